@@ -1,0 +1,110 @@
+"""Environment configuration: every field documented where it is declared, validated with one clear error."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+from atc_torchrl.errors import ConfigError
+
+LOS_MODES = ("continuous", "instant_relevant")
+ON_LOS = ("remove", "continue")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """R(s) + R(a) of the paper; d normalised by `radius_nm` as in the authors' code (case_studies.md)."""
+
+    alpha: float = 0.1
+    delta: float = 0.05
+    psi: float = 0.001
+    radius_nm: float = 10.0
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    """Which aircraft enter an ownship's intruder set.
+
+    The paper's rule: same route, or a crossing route whose next shared intersection neither aircraft has
+    passed. `radius_nm` adds every aircraft within that distance (default 10 nm, the reward radius; 0 = the
+    paper's rule alone), so a just-passed shallow crossing stays visible. `same_route_max` and `range_nm`
+    are the authors' code's extra limits (2 and 100 nm there); null disables them.
+    """
+
+    radius_nm: float = 10.0
+    same_route_max: int | None = None
+    range_nm: float | None = None
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    case: str = "A"  # A, B, C, D (one of A/B/C per episode) or a path to a sector YAML file
+    aircraft: int = 30  # aircraft per episode (the paper: 30; the scaling study 10..100)
+    step_s: float = 12.0  # decision interval (s)
+    arrival_min_s: float = 180.0  # per-route inter-arrival time, uniform in [min, max] in whole steps
+    arrival_max_s: float = 360.0
+    goal_radius_nm: float = 5.0  # an aircraft leaves within this distance of its route end
+    los_nm: float = 3.0  # separation minimum
+    # continuous: every pair, closest approach of the two motions within each step (physical; default).
+    # instant_relevant: the authors' convention, nearest selected intruder at the decision instants.
+    los_mode: str = "continuous"
+    on_los: str = "remove"  # remove: the aircraft leaves as a failure (authors); continue: it flies on
+    max_intruders: int = 20  # K: intruder slots per ownship; the closest K are kept, overflow is counted
+    performance: str = "legacy"  # legacy (authors) or openap: see atc_torchrl/sim/dynamics.py
+    dynamics: dict = field(default_factory=dict)  # overrides of the performance model's constants
+    # torch.compile the pairwise hot path (fuses ~100 elementwise ops into a few kernels; ~10x at E=1024).
+    # Costs a one-time compile per process and shape (seconds, cached on disk); worth it for long runs.
+    compile: bool = False
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+
+    def __post_init__(self):
+        positive = ("step_s", "arrival_min_s", "arrival_max_s", "los_nm", "goal_radius_nm")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"env.{name} = {v!r}: must be a positive number")
+        for name in ("aircraft", "max_intruders"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"env.{name} = {v!r}: must be a positive integer")
+        if self.arrival_min_s > self.arrival_max_s:
+            raise ConfigError(
+                f"env.arrival_min_s ({self.arrival_min_s}) must not exceed env.arrival_max_s ({self.arrival_max_s})"
+            )
+        if round(self.arrival_min_s / self.step_s) < 1:
+            raise ConfigError(f"env.arrival_min_s = {self.arrival_min_s}: must be at least one step ({self.step_s} s)")
+        if self.los_mode not in LOS_MODES:
+            raise ConfigError(f"env.los_mode = {self.los_mode!r}: choose one of {LOS_MODES}")
+        if self.on_los not in ON_LOS:
+            raise ConfigError(f"env.on_los = {self.on_los!r}: choose one of {ON_LOS}")
+        for name, v in asdict(self.reward).items():
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"env.reward.{name} = {v!r}: must be a non-negative number")
+        if self.reward.radius_nm <= 0:
+            raise ConfigError(f"env.reward.radius_nm = {self.reward.radius_nm}: must be > 0")
+        sel = self.selection
+        if not (isinstance(sel.radius_nm, (int, float)) and sel.radius_nm >= 0):
+            raise ConfigError(f"env.selection.radius_nm = {sel.radius_nm!r}: must be >= 0 (0 = paper's rule only)")
+        if sel.same_route_max is not None and (not isinstance(sel.same_route_max, int) or sel.same_route_max < 0):
+            raise ConfigError(f"env.selection.same_route_max = {sel.same_route_max!r}: must be null or an integer >= 0")
+        if sel.range_nm is not None and not (isinstance(sel.range_nm, (int, float)) and sel.range_nm > 0):
+            raise ConfigError(f"env.selection.range_nm = {sel.range_nm!r}: must be null or > 0")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EnvConfig":
+        """Build from a plain mapping (Hydra's env group or make_env's overrides); unknown keys are errors."""
+        d = dict(d)
+        sub = {"reward": RewardConfig, "selection": SelectionConfig}
+        for name, typ in sub.items():
+            if name in d and not isinstance(d[name], typ):
+                d[name] = _build(typ, d[name] or {}, f"env.{name}")
+        return _build(cls, d, "env")
+
+
+def _build(cls, d: dict, prefix: str):
+    known = {f.name for f in fields(cls)}
+    bad = sorted(set(d) - known)
+    if bad:
+        raise ConfigError(f"{prefix}: unknown field(s) {bad}; allowed: {sorted(known)}")
+    return cls(**d)

@@ -1,0 +1,138 @@
+"""Intruder selection and the observation features, computed from the traffic state (both backends).
+
+All work is pairwise over the M aircraft slots of each episode: [E, M, M] tensors, no Python loops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from atc_torchrl.envs import features as F
+from atc_torchrl.envs.separation import FAR, pair_valid
+
+
+@dataclass
+class Intruders:
+    index: torch.Tensor  # [E, M, K] long: slot of each selected intruder (closest first)
+    mask: torch.Tensor  # [E, M, K] bool
+    dist: torch.Tensor  # [E, M, K] nm
+    own_dx: torch.Tensor  # [E, M, K] nm, ownship's distance to the shared intersection (signed)
+    int_dx: torch.Tensor  # [E, M, K] nm, intruder's distance to it (signed)
+    overflow: torch.Tensor  # [E] number of (ownship, intruder) pairs dropped by the cap K
+
+
+def pair_geometry(sectors, route, s, pos, active):
+    """Pairwise distance and intersection distances; [E, M, M] each (o = row = ownship, i = column)."""
+    g, c = sectors.cross_s_self.shape[1], sectors.cross_s_self.shape[2]
+    dist = (pos.unsqueeze(-2) - pos.unsqueeze(-3)).norm(dim=-1)
+    pair = route.unsqueeze(-1) * g + route.unsqueeze(-2)
+    s_own = sectors.cross_s_self.view(g * g, c)[pair]  # [E, M, M, C] crossing distance along ownship route
+    s_int = sectors.cross_s_other.view(g * g, c)[pair]
+    so, si = s.unsqueeze(-1).unsqueeze(-1), s.unsqueeze(-2).unsqueeze(-1)
+    if c == 1:  # straight routes cross at most once: no choice to make (the common, fast case)
+        s_own, s_int = s_own.squeeze(-1), s_int.squeeze(-1)
+        real = s_own >= 0
+        has_ahead = real & (s_own > so.squeeze(-1)) & (s_int > si.squeeze(-1))
+        own_dx, int_dx = s_own - s.unsqueeze(-1), s_int - s.unsqueeze(-2)
+        crosses = real
+    else:
+        real = s_own >= 0
+        ahead = real & (s_own > so) & (s_int > si)
+        has_ahead = ahead.any(-1)
+        # The relevant crossing: the next one ahead of both (crossings are sorted along the ownship's
+        # route); with none ahead (a passed crossing, seen by proximity), the one nearest the ownship.
+        nearest = torch.where(real, (s_own - so).abs(), FAR).argmin(-1)
+        pick = torch.where(has_ahead, ahead.to(torch.int8).argmax(-1), nearest).unsqueeze(-1)
+        own_dx = s_own.gather(-1, pick).squeeze(-1) - s.unsqueeze(-1)
+        int_dx = s_int.gather(-1, pick).squeeze(-1) - s.unsqueeze(-2)
+        crosses = real.any(-1)
+    same = route.unsqueeze(-1) == route.unsqueeze(-2)
+    # Same route: the "intersection" is the intruder itself (signed gap, intruder ahead > 0; see features.py).
+    own_dx = torch.where(same, s.unsqueeze(-2) - s.unsqueeze(-1), torch.where(crosses, own_dx, 0.0))
+    int_dx = torch.where(same | ~crosses, 0.0, int_dx)
+    return dist, own_dx, int_dx, same, has_ahead & ~same
+
+
+def qualify(sectors, route, s, pos, active, sel):
+    """Which (ownship, intruder) pairs enter the ownship's state, and the pair features; [E, M, M] each.
+
+    `active` is a float mask; returns (qualified float mask, dist, own_dx, int_dx, count [E, M]).
+    """
+    dist, own_dx, int_dx, same, crossing_ahead = pair_geometry(sectors, route, s, pos, active)
+    valid = pair_valid(active) > 0
+    qualified = valid & (same | crossing_ahead)
+    if sel.same_route_max is not None:  # authors' code: only the closest n same-route aircraft
+        d_same = torch.where(qualified & same, dist, FAR)
+        rank = d_same.argsort(-1).argsort(-1)
+        qualified = qualified & (~same | (rank < sel.same_route_max))
+    if sel.range_nm is not None:
+        qualified = qualified & (dist <= sel.range_nm)
+    if sel.radius_nm > 0:
+        qualified = qualified | (valid & (dist < sel.radius_nm))
+    q = qualified.to(dist.dtype)
+    return q, dist, own_dx, int_dx, q.sum(-1)
+
+
+def pack(q, dist, k: int, closest: bool):
+    """Slot indices [E, M, K] and float mask of the selected intruders.
+
+    closest=False (no ownship has more than k candidates): the qualified intruders are packed in slot order
+    by a cumulative sum, much cheaper than a sort; the attention is order-free and the sorting baselines
+    sort for themselves. closest=True: the closest k by distance.
+    """
+    e, m, _ = q.shape
+    if closest:
+        top, index = (dist + FAR * (1.0 - q)).topk(min(k, m), dim=-1, largest=False, sorted=True)
+        maskf = (top < FAR).to(q.dtype)
+        if index.shape[-1] < k:
+            index, maskf = _pad(index, k), _pad(maskf, k)
+        return index * maskf.long(), maskf
+    slot = torch.where(q > 0, q.cumsum(-1) - 1.0, float(k)).long()  # unqualified go to a spare column k
+    src = torch.arange(m, device=q.device).expand(e, m, m)
+    index = torch.zeros(e, m, k + 1, dtype=torch.long, device=q.device).scatter_(-1, slot, src)[..., :k]
+    maskf = (torch.arange(k, device=q.device) < q.sum(-1, keepdim=True)).to(q.dtype)
+    return index * maskf.long(), maskf
+
+
+def _pad(x, k):
+    return torch.nn.functional.pad(x, (0, k - x.shape[-1]))
+
+
+def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, closest: bool, los_nm: float):
+    """Select (pack) and featurise: ownship [E, M, 5], intruders [E, M, K, 7], float mask, slot index."""
+    index, maskf = pack(q, dist, k, closest)
+    d_goal = sectors.length[route] - s
+    local = sectors.route_local[route].to(s.dtype)
+    per_aircraft = torch.stack(
+        [
+            d_goal / F.DIST_SCALE_NM,
+            (v - F.SPEED_MIN_KT) / (F.SPEED_MAX_KT - F.SPEED_MIN_KT),
+            acc / F.ACCEL_SCALE_KTS,
+            local / F.ROUTE_SCALE,
+        ],
+        dim=-1,
+    ) * active.unsqueeze(-1)
+    own = torch.cat([per_aircraft, torch.full_like(per_aircraft[..., :1], los_nm / F.DIST_SCALE_NM)], dim=-1)
+    own = own * active.unsqueeze(-1)
+    e, m, _ = index.shape
+    flat = index.reshape(e, m * k, 1)
+    gathered = per_aircraft.gather(1, flat.expand(e, m * k, 4)).view(e, m, k, 4)
+    pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM  # [E, M, M, 3]
+    pair = pair.gather(2, index.unsqueeze(-1).expand(e, m, k, 3))
+    intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
+    return own, intruders, maskf, index
+
+
+def select_intruders(sectors, route, s, pos, active, k: int, sel) -> Intruders:
+    """The selection rule applied to the traffic (bool `active`), capped at the closest k (eager helper)."""
+    q, dist, own_dx, int_dx, count = qualify(sectors, route, s, pos, active.float(), sel)
+    index, maskf = pack(q, dist, k, closest=True)
+    mask = maskf > 0
+
+    def take(x):
+        return x.gather(-1, index).masked_fill(~mask, 0.0)
+
+    overflow = (count - k).clamp(min=0).sum(-1).long()
+    return Intruders(index, mask, take(dist), take(own_dx), take(int_dx), overflow)

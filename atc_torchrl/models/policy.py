@@ -1,0 +1,91 @@
+"""TorchRL actor and critic around one shared network, arranged so that ClipPPOLoss runs it once.
+
+The trap: ClipPPOLoss (torchrl 0.14.1) evaluates the actor (in `_log_weight` -> `actor.get_dist`) and then
+the critic (in `loss_critic`) as two separate modules, so a shared trunk would run twice. Here:
+
+- ONE TensorDictModule (`body`) runs the net and writes both ("agents", "logits") and
+  ("agents", "state_value"). The actor is a ProbabilisticActor on top of it.
+- The critic (`SharedValueCritic`) holds the same body but, when ("agents", "state_value") already
+  carries autograd history, returns it as it is instead of running the net again.
+
+Why that is sound in ClipPPOLoss.forward (torchrl 0.14.1, objectives/ppo.py):
+1. forward clones its input once, `tensordict.clone(False)`, and passes that same object to `_log_weight`
+   (actor) and then to `loss_critic` (critic), in that order. clone(False) copies the nested structure,
+   so nothing is written back into the caller's batch.
+2. `actor.get_dist` runs the actor's deterministic part in place (TensorDictSequential, inplace=True),
+   so the fresh, grad-carrying value lands in that clone before `loss_critic` reads it.
+3. `loss_critic` detaches its input only with separate_losses=True; with the default False the critic
+   loss gradient flows through the actor's pass into the shared weights.
+4. functional=True (default): the loss swaps in its own TensorDictParams, which hold the very same
+   Parameter objects; the critic's params are those of the actor (nn.Module deduplicates them, so an
+   optimizer over loss.parameters() sees each weight once).
+A value that was stored by the collector (no grad) or any call under no_grad (GAE, evaluation) makes the
+critic run the net itself, so it never silently reuses a stale value: it is also a correct GAE value net.
+"""
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torch.distributions import Categorical
+from torchrl.modules import ProbabilisticActor
+
+from .attention import D2MAVANet
+from .baselines import D2MANet, D2MAVNet
+
+OBS_KEY = ("agents", "observation")
+INTRUDERS_KEY = ("agents", "intruders")
+INTRUDER_MASK_KEY = ("agents", "intruder_mask")
+MASK_KEY = ("agents", "mask")
+LOGITS_KEY = ("agents", "logits")
+VALUE_KEY = ("agents", "state_value")
+ACTION_KEY = ("agents", "action")
+LOG_PROB_KEY = ("agents", "action_log_prob")
+
+NETS = {
+    "d2mav_a": (D2MAVANet, {}),
+    "d2mav": (D2MAVNet, {"sort": "distance"}),
+    "d2mav_time": (D2MAVNet, {"sort": "time"}),
+    "d2ma": (D2MANet, {"sort": "distance"}),
+    "d2ma_time": (D2MANet, {"sort": "time"}),
+}
+
+
+def make_net(name="d2mav_a", **net_kwargs):
+    if name not in NETS:
+        raise ValueError(f"unknown model {name!r}; choose one of {sorted(NETS)}")
+    cls, defaults = NETS[name]
+    return cls(**{**defaults, **net_kwargs})
+
+
+class SharedValueCritic(TensorDictModuleBase):
+    """Critic for ClipPPOLoss that reuses the value the actor's pass of the same loss call wrote."""
+
+    def __init__(self, body: TensorDictModule, value_key=VALUE_KEY):
+        super().__init__()
+        self.body = body
+        self.value_key = value_key
+        self.in_keys, self.out_keys = list(body.in_keys), [value_key]
+
+    def forward(self, tensordict):
+        value = tensordict.get(self.value_key, None)
+        if value is not None and value.requires_grad and torch.is_grad_enabled():
+            return tensordict  # fresh from the actor pass: the trunk already ran for this batch
+        return self.body(tensordict)
+
+
+def make_actor_critic(name="d2mav_a", **net_kwargs):
+    """-> (actor, critic) sharing one network. actor(td) writes ("agents", "logits" / "state_value" /
+    "action" / "action_log_prob"); use the critic as ClipPPOLoss's critic and as GAE's value network."""
+    body = TensorDictModule(
+        make_net(name, **net_kwargs),
+        in_keys=[OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY],
+        out_keys=[LOGITS_KEY, VALUE_KEY],
+    )
+    actor = ProbabilisticActor(
+        body,
+        in_keys=[LOGITS_KEY],
+        out_keys=[ACTION_KEY],
+        distribution_class=Categorical,
+        return_log_prob=True,
+        log_prob_key=LOG_PROB_KEY,
+    )
+    return actor, SharedValueCritic(body)

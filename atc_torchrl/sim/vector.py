@@ -1,0 +1,42 @@
+"""The fast backend: batched A320 speed kinematics along fixed routes, E episodes x M aircraft at once.
+
+One call advances every aircraft of every episode by one decision interval with tensor operations only.
+The speed change is integrated exactly (constant rate until the target, then constant speed), so the
+distance flown does not depend on an inner time step.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from atc_torchrl.sim.dynamics import Dynamics
+
+DECELERATE, HOLD, ACCELERATE = 0, 1, 2
+
+
+class VectorKinematics:
+    def __init__(self, dynamics: Dynamics, step_s: float):
+        self.dt = float(step_s)
+        self.tas_min, self.tas_max = dynamics.tas_min, dynamics.tas_max
+        self.tas_dec = max(dynamics.tas(dynamics.cas_decel_target_kt), self.tas_min)
+        self.tas_acc = min(dynamics.tas(dynamics.cas_accel_target_kt), self.tas_max)
+        self.accel, self.decel = dynamics.accel_kts, dynamics.decel_kts
+
+    def advance(self, s: torch.Tensor, v: torch.Tensor, action: torch.Tensor, active: torch.Tensor):
+        """Distance flown (nm), TAS (kt) and acceleration (kt/s) after one step; inactive slots are unchanged.
+
+        Hold re-commands the current speed (BlueSky: the current CAS), so the aircraft stops changing speed.
+        """
+        target = torch.where(action == DECELERATE, self.tas_dec, torch.where(action == ACCELERATE, self.tas_acc, v))
+        dv = target - v
+        rate = torch.where(dv > 0, self.accel, self.decel)
+        t_reach = (dv.abs() / rate).clamp(max=self.dt)  # time spent changing speed within the step
+        sign = dv.sign()
+        v1 = torch.where(t_reach < self.dt, target, v + sign * rate * self.dt)  # exact target, no drift
+        ds = (v * t_reach + 0.5 * sign * rate * t_reach * t_reach + v1 * (self.dt - t_reach)) / 3600.0
+        acc = torch.where(t_reach < self.dt, 0.0, sign * rate)
+        return (
+            torch.where(active, s + ds, s),
+            torch.where(active, v1, v),
+            torch.where(active, acc, torch.zeros_like(acc)),
+        )
