@@ -1,0 +1,1 @@
+"""Evaluation: rollouts of any policy, the paper's experiments, plots."""

@@ -1,0 +1,74 @@
+"""Play whole episodes of any policy in a batched environment and gather the per-episode statistics."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tqdm import tqdm
+
+from atc_torchrl.envs import STAT_KEYS
+
+
+class ConstantPolicy(TensorDictModuleBase):
+    """Every aircraft always gives the same advisory; action 1 (hold) is the always-hold floor."""
+
+    def __init__(self, action: int = 1):
+        super().__init__()
+        self.action = action
+        self.in_keys, self.out_keys = [("agents", "mask")], [("agents", "action")]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(("agents", "action"), torch.full_like(td.get(("agents", "mask")), self.action, dtype=torch.long))
+        return td
+
+
+@torch.no_grad()
+def play(env, policy, episodes: int, progress: bool = True, desc: str = "episodes") -> dict:
+    """Run until `episodes` episodes have finished; episodes are ordered by the step they end at, ties by
+    environment index (the paper's convention for rolling scores). Returns per-episode stats as lists,
+    the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
+    """
+    td = env.reset()
+    done_stats = {k: [] for k in STAT_KEYS}
+    actions = torch.zeros(3, dtype=torch.long)
+    agent_steps, t0 = 0, time.perf_counter()
+    bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0)
+    while len(done_stats["score"]) < episodes:
+        td = policy(td)
+        mask = td.get(("agents", "mask"))
+        agent_steps += int(mask.sum())
+        actions += torch.bincount(td.get(("agents", "action"))[mask].flatten().cpu(), minlength=3)
+        out, td = env.step_and_maybe_reset(td)
+        done = out.get(("next", "done")).squeeze(-1)
+        if done.any():
+            stats = out.get(("next", "stats"))[done]
+            for k in STAT_KEYS:
+                done_stats[k] += stats.get(k).tolist()
+            bar.update(int(done.sum()))
+    bar.close()
+    wall = time.perf_counter() - t0
+    return {
+        **{k: v[:episodes] for k, v in done_stats.items()},
+        "actions": actions.tolist(),
+        "agent_steps": agent_steps,
+        "wall_s": wall,
+    }
+
+
+def summarize(result: dict) -> dict:
+    """Mean, std, median score and LOS per episode, the action distribution."""
+    score = torch.tensor(result["score"], dtype=torch.float64)
+    acts = torch.tensor(result["actions"], dtype=torch.float64)
+    frac = (acts / acts.sum().clamp(min=1)).tolist()
+    return {
+        "episodes": len(result["score"]),
+        "score_mean": round(score.mean().item(), 4),
+        "score_std": round(score.std().item(), 4) if len(score) > 1 else 0.0,
+        "score_median": score.median().item(),
+        "los_aircraft_per_episode": round(sum(result["los_aircraft"]) / len(score), 4),
+        "los_pairs_per_episode": round(sum(result["los_pairs"]) / len(score), 4),
+        "action_fraction": {"decelerate": round(frac[0], 4), "hold": round(frac[1], 4), "accelerate": round(frac[2], 4)},
+    }

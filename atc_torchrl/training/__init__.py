@@ -1,0 +1,1 @@
+"""Training: PPO with TorchRL's collectors, GAE and ClipPPOLoss; checkpoints; convergence tracking."""

@@ -1,0 +1,109 @@
+"""The PPO update: GAE per aircraft slot, advantage normalisation over valid entries, ClipPPOLoss epochs.
+
+Only agent-steps of active aircraft are trained on: the batch [E, T, M] is compacted to its N valid entries
+before the epochs, and each minibatch's intruder padding is trimmed to its largest real intruder count. The
+network then does no work for empty slots or padding (on case A about 2/3 of the slots are empty).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value.functional import generalized_advantage_estimate
+
+from atc_torchrl.models.policy import (
+    ACTION_KEY, INTRUDER_MASK_KEY, INTRUDERS_KEY, LOG_PROB_KEY, MASK_KEY, OBS_KEY, VALUE_KEY,
+)
+
+ADV_KEY, TARGET_KEY = ("agents", "advantage"), ("agents", "value_target")
+TRAIN_KEYS = ["observation", "intruders", "intruder_mask", "mask", "action", "action_log_prob"]
+
+
+def make_loss(actor, critic, algo) -> ClipPPOLoss:
+    loss = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=algo.clip_epsilon,
+        entropy_coeff=algo.entropy_coef,
+        critic_coeff=algo.critic_coef,
+        loss_critic_type=algo.critic_loss,  # l2: the paper's squared advantage (torchrl defaults to smooth_l1)
+        normalize_advantage=False,  # torchrl's ignores the mask: normalised over valid entries below
+    )
+    loss.set_keys(
+        advantage=ADV_KEY, value_target=TARGET_KEY, value=VALUE_KEY, action=ACTION_KEY,
+        sample_log_prob=LOG_PROB_KEY, reward=("agents", "reward"), done=("agents", "done"),
+        terminated=("agents", "terminated"),
+    )
+    loss.loss_mask_key = MASK_KEY  # every loss term ignores empty slots (also when not compacted)
+    return loss
+
+
+@torch.no_grad()
+def add_advantages(batch: TensorDict, body, gamma: float, lmbda: float) -> TensorDict:
+    """GAE over time for every aircraft slot with that slot's own done flags. batch: [E, T].
+
+    V(s_t) is the value the policy wrote while collecting (same weights); V(s_{t+1}) is the next step's, and
+    one extra forward pass gives it for the last step. Where the slot's aircraft left (done) nothing is
+    bootstrapped, and at an episode's end every slot is done, so partial resets inside the batch are safe.
+    """
+    value = batch.get(VALUE_KEY)  # [E, T, M, 1]
+    last = batch.get("next")[:, -1].select(OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY).clone()
+    last_value = body(last).get(VALUE_KEY)
+    next_value = torch.cat([value[:, 1:], last_value.unsqueeze(1)], dim=1)
+    nxt = batch.get("next")
+    adv, target = generalized_advantage_estimate(
+        gamma, lmbda, value, next_value,
+        nxt.get(("agents", "reward")), nxt.get(("agents", "done")), nxt.get(("agents", "terminated")), time_dim=1,
+    )
+    batch.set(ADV_KEY, adv)
+    batch.set(TARGET_KEY, target)
+    return batch
+
+
+def valid_entries(batch: TensorDict) -> TensorDict:
+    """The N agent-steps of active aircraft, flat [N], with advantages normalised over exactly them."""
+    agents = batch.get("agents")
+    flat = agents.select(*TRAIN_KEYS, "advantage", "value_target")[agents.get("mask")]
+    adv = flat.get("advantage")
+    flat.set("advantage", (adv - adv.mean()) / adv.std().clamp(min=1e-6) if adv.numel() > 1 else adv * 0)
+    return flat
+
+
+def trim_padding(agents: TensorDict) -> TensorDict:
+    """Cut the intruder dimension to the largest real count (the env packs real intruders first)."""
+    k = int(agents.get("intruder_mask").sum(-1).max()) if agents.numel() else 0
+    k = max(k, 1)
+    out = agents.clone(False)
+    out.set("intruders", agents.get("intruders")[:, :k])
+    out.set("intruder_mask", agents.get("intruder_mask")[:, :k])
+    return out
+
+
+def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torch.Generator) -> dict:
+    """Epochs of shuffled minibatches over the flat valid entries; returns mean losses and diagnostics."""
+    n = flat.batch_size[0]
+    sums: dict[str, float] = {}
+    count = 0
+    params = [p for g in optim.param_groups for p in g["params"]]
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=bool(algo.bf16))
+    for _ in range(algo.epochs):
+        perm = torch.randperm(n, generator=generator)
+        for idx in perm.split(algo.minibatch_size):
+            if idx.numel() < 2:
+                continue
+            agents = trim_padding(flat[idx])
+            td = TensorDict(agents=agents, batch_size=[idx.numel()])
+            with autocast:
+                out = loss(td)
+            total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+            optim.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
+            optim.step()
+            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
+                if key in out.keys():
+                    sums[key] = sums.get(key, 0.0) + float(out[key].detach().float().mean())
+            sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)
+            count += 1
+    return {k: v / max(count, 1) for k, v in sums.items()}

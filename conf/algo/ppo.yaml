@@ -1,0 +1,12 @@
+# PPO. The paper's values (shared/reference/paper_results.yaml) unless marked "ours" (the paper gives none).
+lr: 1.0e-4
+gamma: 0.99
+gae_lambda: 0.95
+clip_epsilon: 0.2
+entropy_coef: 1.0e-4
+critic_coef: 1.0        # ours
+critic_loss: l2         # the paper's squared advantage
+epochs: 4               # ours
+minibatch_size: 4096    # ours: agent-steps per minibatch
+max_grad_norm: 1.0      # ours
+bf16: false             # bfloat16 autocast for the network in the update (ours)

@@ -1,0 +1,4 @@
+# @package _global_
+# Case study C (shared/reference/case_studies.md); use as +case=C
+env:
+  case: C

@@ -1,0 +1,4 @@
+# baseline of the paper (atc_torchrl/models/baselines.py)
+name: d2ma_time
+enc_dim: 128
+hidden_dim: 256

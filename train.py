@@ -1,0 +1,31 @@
+"""Train D2MAV-A (or a baseline) with PPO. Examples:
+
+    python train.py                                  # case A, a short default budget
+    python train.py +case=C collector.workers=30     # the paper's 30 parallel workers, case C
+    python train.py -m +case=A,B algo.lr=1e-4,3e-4   # a Hydra sweep
+    python train.py resume=runs/.../checkpoints/last.pt
+The run directory holds config.yaml, csv/, wandb/, checkpoints/ and result.json; the last stdout line is the
+result JSON.
+"""
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from atc_torchrl.utils.report import emit_result, setup_logging
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    from hydra.core.hydra_config import HydraConfig
+
+    from atc_torchrl.training.loop import train
+
+    setup_logging()
+    run_dir = HydraConfig.get().runtime.output_dir
+    result = train(OmegaConf.to_container(cfg, resolve=True), run_dir)
+    emit_result(result, run_dir)
+    return result["score_rolling"]  # the sweep objective (optuna sweeper)
+
+
+if __name__ == "__main__":
+    main()
