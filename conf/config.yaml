@@ -32,6 +32,6 @@ hydra:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.case}_${model.name}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}_${env.case}_${model.name}  # .hydra/overrides.yaml inside lists the overrides
   job:
     chdir: false

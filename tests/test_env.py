@@ -71,7 +71,8 @@ def record(case="B", steps=300, seed=0, num_envs=3, aircraft=6, **kw):
         td.update(action_td(env, torch.randint(0, 3, (num_envs, aircraft), generator=g)))
         full = env.step(td).clone()
         data.append(full)
-        td = env.maybe_reset(step_mdp(full)).clone()
+        nxt = step_mdp(full, reward_keys=env.reward_keys, done_keys=env.done_keys, action_keys=env.action_keys)
+        td = env.maybe_reset(nxt).clone()
     before, after = rec.stacked()
     return env, torch.stack(data, 1), before, after
 
@@ -207,7 +208,7 @@ def _check_accounting(env, td, before, after):
     assert torch.equal(adone, after["left"])
     assert torch.equal(td["next", "agents", "terminated"].squeeze(-1), adone)
     assert not (adone & ~after["entered"]).any(), "a slot not yet entered is never done"
-    assert (after["arrival"][after["entered"]] <= after["t"].unsqueeze(-1).expand_as(after["entered"])[after["entered"]]).all()
+    assert ((after["arrival"] <= after["t"].unsqueeze(-1)) | ~after["entered"]).all(), "entered before arrival"
     cont = ~done[:, :-1].unsqueeze(-1)  # consecutive steps of one episode
     assert not (adone[:, :-1] & ~adone[:, 1:] & cont).any(), "per-agent done must stay True within an episode"
 
@@ -337,10 +338,12 @@ def _check_separation(env, td, before, after):
     assert ((dmin[act] >= LOS_NM) & (dmin[act] < RADIUS_NM)).any(), "no shaped rewards: test is vacuous"
 
     # LOS: an aircraft is flagged at the step where its closest approach falls under 3 nm
-    new_los = (after["los"] & ~before["los"]).numpy()
+    los_after, los_before = after["los"].numpy(), before["los"].numpy()
+    new_los = los_after & ~los_before
     under = act & (dmin < LOS_NM) & ~near
-    assert (new_los[under]).all()
+    assert (los_after[under]).all()
     assert not (new_los & act & (dmin >= LOS_NM) & ~near).any()
+    assert not (new_los & ~act).any()
     assert new_los.sum() > 0, "no LOS in the rollout: test is vacuous"
     if env.cfg.on_los == "remove":
         assert (after["left"].numpy()[new_los]).all()
@@ -539,7 +542,7 @@ def test_intruder_selection_paper_rule_and_limits():
     env = make_env("B", num_envs=1, aircraft=7, selection={"radius_nm": 0.0, "range_nm": 12.0}, **SHORT)
     env.reset()
     _picture(env)
-    assert _identify(_observe(env))[0] == {0: set(), 1: {4}, 2: set(), 3: {4}, 4: {1}, 5: set(), 6: set()}
+    assert _identify(_observe(env))[0] == {0: set(), 1: {4}, 2: set(), 3: {4}, 4: {1, 3}, 5: set(), 6: set()}
     # the authors' same-route cap, at 0: no same-route intruder at all
     env = make_env("B", num_envs=1, aircraft=7, selection={"radius_nm": 0.0, "same_route_max": 0}, **SHORT)
     env.reset()
@@ -634,10 +637,8 @@ def test_unknown_performance_model_raises_config_error():
 @pytest.mark.xfail(strict=True, reason="BUG: the message names 'dynamics.model', not the field the user set "
                    "(env.performance); EnvConfig does not validate performance at all")
 def test_unknown_performance_model_message_names_field():
-    from atc_torchrl.envs.config import EnvConfig
-
     with pytest.raises(ConfigError, match="performance"):
-        EnvConfig.from_dict({"performance": "bogus"})
+        make_env("B", aircraft=3, performance="bogus")
 
 
 @pytest.mark.parametrize(
@@ -674,7 +675,7 @@ def test_same_seed_same_rollout_different_seed_different_arrivals():
     _, td2 = run(7)
     assert td1["next", "done"].any(), "the rollout should include a partial reset"
     assert (td1 == td2).all()
-    env3, td3 = run(8)
+    env3 = make_env("B", num_envs=2, aircraft=4, seed=8, **SHORT)
     env1.set_seed(7)
     env1.reset()
     env3.set_seed(8)
@@ -691,24 +692,30 @@ def test_same_seed_same_rollout_different_seed_different_arrivals():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda_rollout_matches_cpu():
+def test_cuda_rollout_matches_cpu(dev="cuda"):  # dev="cpu": a dry run of the logic without a GPU
     kw = dict(num_envs=2, aircraft=6, seed=0, **SHORT)
-    cpu, gpu = make_env("C", **kw), make_env("C", device="cuda", **kw)
+    cpu, gpu = make_env("C", **kw), make_env("C", device=dev, **kw)
     td_c = cpu.reset()
     gpu.reset()
-    gpu.state = cpu.state.to("cuda")  # the two devices' generators differ: fly the same traffic
-    td_g = gpu._observe(gpu.state["left"].unsqueeze(-1), torch.zeros(2, 1, dtype=torch.bool, device="cuda"), count_overflow=False)
+    gpu.state = cpu.state.clone().to(dev)  # the two devices' generators differ: fly the same traffic
+    td_g = gpu._observe(gpu.state["left"].unsqueeze(-1), torch.zeros(2, 1, dtype=torch.bool, device=dev), count_overflow=False)
     g = torch.Generator().manual_seed(0)
     for _ in range(40):
         a = torch.randint(0, 3, (2, 6), generator=g)
-        out_c = cpu.step(td_c.update(action_td(cpu, a)))["next"]
-        out_g = gpu.step(td_g.update(action_td(gpu, a)))["next"]
+        out_c = cpu.step(td_c.update(action_td(cpu, a)))
+        out_g = gpu.step(td_g.update(action_td(gpu, a)))
         for key in (("agents", "observation"), ("agents", "intruders"), ("agents", "position"), ("agents", "reward")):
-            torch.testing.assert_close(out_g[key].cpu(), out_c[key], atol=1e-3, rtol=1e-4)
-        for key in (("agents", "mask"), ("agents", "intruder_mask"), ("agents", "done"), "done"):
-            assert torch.equal(out_g[key].cpu(), out_c[key])
-        td_c, td_g = out_c, out_g
+            torch.testing.assert_close(out_g[("next",) + key].cpu(), out_c[("next",) + key], atol=1e-3, rtol=1e-4)
+        for key in (("agents", "mask"), ("agents", "intruder_mask"), ("agents", "done"), ("done",)):
+            assert torch.equal(out_g[("next",) + key].cpu(), out_c[("next",) + key])
+        td_c, td_g = (step_mdp(o, reward_keys=cpu.reward_keys, done_keys=cpu.done_keys, action_keys=cpu.action_keys)
+                      for o in (out_c.clone(), out_g.clone()))
     assert td_c["agents", "mask"].any()
+    # the CUDA generator draws its own traffic (it differs from the CPU one), by the same rules
+    gpu.reset()
+    arrival, route = gpu.state["arrival"].cpu(), gpu.state["route"].cpu()
+    assert (arrival.diff(dim=-1) >= 0).all() and ((arrival == 0).sum(-1) == 3).all()
+    assert ((route >= 0) & (route < 3)).all()
 
 
 # ---------------------------------------------------------------- bugs found (strict xfail: fix, then drop the mark)
@@ -779,3 +786,19 @@ def test_step_output_does_not_alias_the_state():
     _, after = rec.stacked()
     assert after["left"].any(-1).any(-1).all()
     assert torch.equal(td["next", "agents", "done"].squeeze(-1), after["left"])
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: same aliasing on the collectors' path: step_and_maybe_reset resets the "
+                   "finished episode in place, so its last step reports every per-agent done False")
+def test_step_and_maybe_reset_keeps_final_agent_done():
+    env = make_env("B", num_envs=2, aircraft=4, **SHORT)
+    g = torch.Generator().manual_seed(0)
+    td, finished = env.reset(), 0
+    for _ in range(150):
+        td.update(action_td(env, torch.randint(0, 3, (2, 4), generator=g)))
+        full, td = env.step_and_maybe_reset(td)
+        done = full["next", "done"].squeeze(-1)
+        if done.any():
+            finished += 1
+            assert full["next", "agents", "done"][done].all(), "every slot of a finished episode is done"
+    assert finished

@@ -72,3 +72,39 @@ def summarize(result: dict) -> dict:
         "los_pairs_per_episode": round(sum(result["los_pairs"]) / len(score), 4),
         "action_fraction": {"decelerate": round(frac[0], 4), "hold": round(frac[1], 4), "accelerate": round(frac[2], 4)},
     }
+
+
+class LogitsPolicy(TensorDictModuleBase):
+    """A trained network as an evaluation policy: greedy (argmax of the logits) or sampled from them.
+
+    `net` is the bare network (logits, value = net(observation, intruders, intruder_mask)). It runs on the
+    active slots only, with the intruder padding cut to their largest real count (the env packs real
+    intruders first and the networks treat the mask exactly, so this changes no output, only the work).
+    Sampling uses its own CPU generator: a seed fixes the actions whatever else draws from torch's RNG.
+    Greedy is computed here rather than through ExplorationType.DETERMINISTIC, which for
+    torch.distributions.Categorical falls back to `mode` with a UserWarning on every call.
+    """
+
+    def __init__(self, net: torch.nn.Module, greedy: bool = True, seed: int | None = None):
+        super().__init__()
+        self.net, self.greedy = net, greedy
+        self.generator = torch.Generator().manual_seed(seed) if seed is not None else torch.Generator()
+        self.in_keys = [("agents", k) for k in ("observation", "intruders", "intruder_mask", "mask")]
+        self.out_keys = [("agents", "action")]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        mask = td.get(("agents", "mask"))  # only active aircraft are evaluated (rows are independent)
+        action = torch.ones(mask.shape, dtype=torch.long, device=mask.device)  # empty slots: hold (ignored)
+        if mask.any():
+            imask = td.get(("agents", "intruder_mask"))[mask]
+            k = max(int(imask.sum(-1).max()), 1)
+            intr = td.get(("agents", "intruders"))[mask][:, :k]
+            logits, _ = self.net(td.get(("agents", "observation"))[mask], intr, imask[:, :k])
+            if self.greedy:
+                active = logits.argmax(-1)
+            else:
+                probs = torch.softmax(logits.float(), -1).cpu()
+                active = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
+            action[mask] = active.to(mask.device)
+        td.set(("agents", "action"), action)
+        return td

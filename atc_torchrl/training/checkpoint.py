@@ -43,12 +43,18 @@ def load_checkpoint(path: str | Path) -> dict:
 
 
 def load_model_weights(module: torch.nn.Module, state: dict, path) -> None:
-    """Load network weights, turning a shape or key mismatch into an error that names the cause."""
-    try:
-        module.load_state_dict(state)
-    except RuntimeError as exc:
-        first = [ln.strip() for ln in str(exc).splitlines() if ln.strip()][1:3]
+    """Load network weights; a key or shape mismatch is one error that names the first differing tensor."""
+    own = module.state_dict()
+    missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    shapes = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
+    if missing or extra or shapes:
+        if shapes:
+            k = shapes[0]
+            what = f"{k} is {tuple(state[k].shape)} there, {tuple(own[k].shape)} here"
+        else:
+            what = f"missing {missing[:2]}" if missing else f"unexpected {extra[:2]}"
         raise ConfigError(
-            f"checkpoint {path}: its network does not match this model config ({'; '.join(first)[:300]}); "
+            f"checkpoint {path}: its network does not match this model config ({what}); "
             "use the same model (model=...) and widths as the run that wrote it"
-        ) from None
+        )
+    module.load_state_dict(state)

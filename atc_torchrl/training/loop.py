@@ -73,7 +73,6 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         optim.load_state_dict(resume["optim"])
         counters.update({k: type(counters[k])(v) for k, v in resume["counters"].items()})
         tracker.load_state_dict(resume["tracker"])
-        torch.set_rng_state(resume["rng"]["torch"])
         gen.set_state(resume["rng"]["minibatches"])
         log.info("resumed from %s at iteration %d (%d episodes)", c.resume, counters["iteration"], tracker.episodes)
     elif c.get("init_from"):
@@ -84,6 +83,7 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
     steps = int(c.collector.steps)
     collector, env = make_collector(env_cfg, actor, workers, epw, steps, c.seed)
     if resume is not None:
+        torch.set_rng_state(resume["rng"]["torch"])  # after building: construction may draw random numbers
         if env is not None and "env" in resume:
             restore_env(env, collector, resume["env"])
             log.info("in-process simulator state restored: the run continues the same episodes")

@@ -1,0 +1,8 @@
+"""`python -m atc_torchrl.evaluate checkpoint=PATH [case=C] [aircraft=N] ...`: see atc_torchrl/evaluation/evaluate.py."""
+
+import sys
+
+from atc_torchrl.evaluation.evaluate import main
+
+if __name__ == "__main__":
+    sys.exit(main())
