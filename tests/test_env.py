@@ -475,7 +475,7 @@ def _identify(obs):
     return sets, rows
 
 
-def _hand_features(sec, cross, route, s, v, acc):
+def _hand_features(sec, route, s, v, acc):
     """Independent positions (start + s * direction) and the intruder features, divided by 100 nm."""
     starts = [w[0] for w in sec.waypoints_xy]
     dirs = [(w[1] - w[0]) / np.linalg.norm(w[1] - w[0]) for w in sec.waypoints_xy]
@@ -510,7 +510,7 @@ def test_intruder_selection_default_rule():
     st = env.state
     route, s = st["route"][0].tolist(), st["s"][0].double().numpy()
     v, acc = st["v"][0].double().numpy(), st["acc"][0].double().numpy()
-    pos, per_aircraft, pair = _hand_features(sec, cross, route, s, v, acc)
+    pos, per_aircraft, pair = _hand_features(sec, route, s, v, acc)
     np.testing.assert_allclose(st["pos"][0, :5].numpy(), pos[:5], atol=1e-3)
     for o, found in rows.items():
         for i, row in found.items():
@@ -634,8 +634,6 @@ def test_unknown_performance_model_raises_config_error():
         make_env("B", aircraft=3, performance="bogus")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: the message names 'dynamics.model', not the field the user set "
-                   "(env.performance); EnvConfig does not validate performance at all")
 def test_unknown_performance_model_message_names_field():
     with pytest.raises(ConfigError, match="performance"):
         make_env("B", aircraft=3, performance="bogus")
@@ -718,12 +716,9 @@ def test_cuda_rollout_matches_cpu(dev="cuda"):  # dev="cpu": a dry run of the lo
     assert ((route >= 0) & (route < 3)).all()
 
 
-# ---------------------------------------------------------------- bugs found (strict xfail: fix, then drop the mark)
+# ---------------------------------------------------------------- regressions of bugs found and fixed
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: instant_relevant LOS pairs: scatter_ writes padding entries "
-                   "(index 0, value 0) after the real ones and erases a LOS with slot 0; hidden by symmetry "
-                   "unless the selection is asymmetric (same_route_max)")
 def test_instant_relevant_counts_every_los_pair():
     env = make_env("B", num_envs=1, aircraft=3, los_mode="instant_relevant",
                    selection={"same_route_max": 1, "radius_nm": 0.0})
@@ -738,8 +733,6 @@ def test_instant_relevant_counts_every_los_pair():
     assert int(out["stats", "los_pairs"]) == 2  # pairs (0, 1) and (0, 2); got 1
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: on truncation (t >= max_steps) the per-agent done stays False for "
-                   "aircraft still flying, so GAE per slot runs across the reset into the next episode")
 def test_truncation_ends_every_slot():
     env = make_env("B", num_envs=1, aircraft=6, **SHORT)
     env.reset()
@@ -753,8 +746,6 @@ def test_truncation_ends_every_slot():
     assert not out["agents", "terminated"][0, flying].any()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: the reset observation drops intruders beyond K without counting "
-                   "them (_reset calls _observe with count_overflow=False)")
 def test_overflow_counts_the_reset_observation():
     env = make_env("C", num_envs=1, aircraft=3, max_intruders=1)  # three routes, all crossing: 2 qualify each
     td = env.reset()
@@ -764,8 +755,6 @@ def test_overflow_counts_the_reset_observation():
     assert int(out["stats", "intruder_overflow"]) == 6
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: dynamics accepts cas_init_kt below the decelerate target (only the "
-                   "envelope is checked), so aircraft start slower than tas_min, which max_steps relies on")
 def test_initial_speed_within_commanded_range():
     try:
         env = make_env("B", aircraft=3, dynamics={"cas_min_kt": 100.0, "cas_init_kt": 120.0})
@@ -775,9 +764,6 @@ def test_initial_speed_within_commanded_range():
     assert (env.state["v"] >= env.dynamics.tas_min - 1e-3).all()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: ('agents', 'done') is st['left'].unsqueeze(-1), a view of the "
-                   "simulator state that later steps and resets change in place: every stored step of env.rollout "
-                   "shows the final per-agent done")
 def test_step_output_does_not_alias_the_state():
     env = make_env("B", num_envs=2, aircraft=4, **SHORT)
     rec = Recorder(env)
@@ -788,8 +774,6 @@ def test_step_output_does_not_alias_the_state():
     assert torch.equal(td["next", "agents", "done"].squeeze(-1), after["left"])
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: same aliasing on the collectors' path: step_and_maybe_reset resets the "
-                   "finished episode in place, so its last step reports every per-agent done False")
 def test_step_and_maybe_reset_keeps_final_agent_done():
     env = make_env("B", num_envs=2, aircraft=4, **SHORT)
     g = torch.Generator().manual_seed(0)

@@ -149,7 +149,7 @@ class ATCEnv(EnvBase):
             self.state[idx] = self._new_episodes(idx.numel())
         # Restarted episodes have nothing left and are not done; the others keep their flags.
         not_done = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
-        self._obs = self._observe(self.state["left"].unsqueeze(-1), not_done, count_overflow=False)
+        self._obs = self._observe(not_done, count_overflow=self.state["t"] == 0)
         return self._obs
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -161,9 +161,9 @@ class ATCEnv(EnvBase):
             st["s"], st["v"], st["route"], st["pos"], action, activef, st["los_pairs"]
         )
         if cfg.los_mode == "instant_relevant":  # authors: the selected intruders at the decision instant only
-            intr = select_intruders(self.sectors, st["route"], s1, p1, active, self.m, cfg.selection)
-            d_sel = intr.dist.masked_fill(~intr.mask, FAR)
-            under = torch.zeros_like(los_pairs).scatter_(-1, intr.index, (d_sel < cfg.los_nm).float())
+            q, dist, _, _, _ = self._qualify(self.sectors, st["route"], s1, p1, activef, cfg.selection)
+            d_sel = torch.where(q > 0, dist, FAR)
+            under = (d_sel < cfg.los_nm).float()
             los_pairs = torch.maximum(st["los_pairs"], torch.maximum(under, under.transpose(-1, -2)).triu(1))
             d_close = d_sel.amin(-1)
         st["los_pairs"] = los_pairs
@@ -186,10 +186,9 @@ class ATCEnv(EnvBase):
         st["entered"] |= entering
         start = self.sectors.locate(st["route"], torch.zeros_like(s1))
         st["pos"] = torch.where(entering.unsqueeze(-1), start, st["pos"])
-        agent_done = st["left"].unsqueeze(-1)
         episode_done = (st["entered"] & st["left"]).all(-1, keepdim=True)
         truncated = (st["t"] >= self.max_steps).unsqueeze(-1) & ~episode_done  # a safety net; never reached
-        out = self._observe(agent_done, episode_done | truncated, truncated)
+        out = self._observe(episode_done | truncated, truncated)
         out.set(("agents", "reward"), reward.unsqueeze(-1))
         self._obs = out.exclude(("agents", "reward"))
         return out
@@ -202,7 +201,8 @@ class ATCEnv(EnvBase):
         under = (dpair < self.cfg.los_nm).to(dpair.dtype).triu(1)
         return s1, v1, acc1, p1, dpair.amin(-1), torch.maximum(los_pairs, under)
 
-    def _observe(self, agent_done, episode_done, truncated=None, count_overflow=True) -> TensorDict:
+    def _observe(self, episode_done, truncated=None, count_overflow=True) -> TensorDict:
+        """The observation, done flags and statistics of the current state (fresh tensors, never views)."""
         cfg, st = self.cfg, self.state
         active = self.active
         activef = active.to(torch.float32)
@@ -213,8 +213,8 @@ class ATCEnv(EnvBase):
         own, intruders, maskf, _ = self._encode(
             self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx, int_dx, self.k, closest, cfg.los_nm
         )
-        if count_overflow:
-            st["intruder_overflow"] += (count - self.k).clamp(min=0).sum(-1).long()
+        # count_overflow: True, or a [E] mask of the episodes whose observation is new (the restarted ones)
+        st["intruder_overflow"] += (count - self.k).clamp(min=0).sum(-1).long() * count_overflow
         e, m = self.num_envs, self.m
         stats = TensorDict(
             score=st["success"].sum(-1),
@@ -228,6 +228,10 @@ class ATCEnv(EnvBase):
         )
         if truncated is None:
             truncated = torch.zeros_like(episode_done)
+        # An aircraft is done from the step it leaves; a truncated episode ends every slot (no bootstrapping
+        # into the next episode), but only a departure is terminal.
+        agent_term = st["left"].unsqueeze(-1).clone()
+        agent_done = agent_term | truncated.unsqueeze(-1)
         agents = TensorDict(
             observation=own,
             intruders=intruders,
@@ -235,7 +239,7 @@ class ATCEnv(EnvBase):
             mask=active,
             position=pos,
             done=agent_done,
-            terminated=agent_done.clone(),
+            terminated=agent_term,
             batch_size=[e, m],
         )
         return TensorDict(

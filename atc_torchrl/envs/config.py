@@ -74,6 +74,12 @@ class EnvConfig:
             )
         if round(self.arrival_min_s / self.step_s) < 1:
             raise ConfigError(f"env.arrival_min_s = {self.arrival_min_s}: must be at least one step ({self.step_s} s)")
+        from atc_torchrl.sim.dynamics import PERFORMANCE_MODELS
+
+        if self.performance not in PERFORMANCE_MODELS:
+            raise ConfigError(f"env.performance = {self.performance!r}: choose one of {sorted(PERFORMANCE_MODELS)}")
+        if not isinstance(self.compile, bool):
+            raise ConfigError(f"env.compile = {self.compile!r}: must be true or false")
         if self.los_mode not in LOS_MODES:
             raise ConfigError(f"env.los_mode = {self.los_mode!r}: choose one of {LOS_MODES}")
         if self.on_los not in ON_LOS:

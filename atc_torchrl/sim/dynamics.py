@@ -68,10 +68,17 @@ class Dynamics:
             raise ConfigError(
                 f"dynamics.cas_min_kt ({self.cas_min_kt}) must be below dynamics.cas_max_kt ({self.cas_max_kt})"
             )
-        if not self.cas_min_kt <= self.cas_init_kt <= self.cas_max_kt:
+        lo = max(self.cas_min_kt, self.cas_decel_target_kt)
+        hi = min(self.cas_max_kt, self.cas_accel_target_kt)
+        if lo >= hi:
             raise ConfigError(
-                f"dynamics.cas_init_kt = {self.cas_init_kt}: must lie in the envelope "
-                f"[{self.cas_min_kt}, {self.cas_max_kt}] kt CAS"
+                f"dynamics: the speed range [max(cas_min_kt, cas_decel_target_kt), min(cas_max_kt, "
+                f"cas_accel_target_kt)] = [{lo}, {hi}] kt CAS is empty"
+            )
+        if not lo <= self.cas_init_kt <= hi:
+            raise ConfigError(
+                f"dynamics.cas_init_kt = {self.cas_init_kt}: must lie in the reachable speed range "
+                f"[{lo}, {hi}] kt CAS (envelope and decelerate/accelerate targets)"
             )
 
     # Derived TAS figures (kt) and rates (kt/s) used by the simulator.

@@ -1,0 +1,294 @@
+"""Throughput of the full PPO loop (collection + GAE + update) on the default config, in this process.
+
+    python scripts/benchmark_train.py [--iterations 6] [--warmup 1] [--bf16] [--workers 0] [overrides ...]
+    python scripts/benchmark_train.py --iterations 3 model.enc_dim=16 model.hidden_dim=32 +case=B
+
+Runs train() (atc_torchrl/training/loop.py) on the composed Hydra config (conf/, default case A) for a few
+iterations, timing collection, GAE and the PPO update of every iteration (the first `--warmup` iterations,
+which include torch.compile and allocator warm-up, are left out of the rates). Then:
+
+- measures this machine's matrix-multiply rate: torch.mm of 2048 x 2048 matrices, fp32 and bf16, best of
+  a few repetitions, on the same thread count as the learner;
+- counts the network's FLOPs (2 per multiply-add) per forward pass of one agent-step for D2MAV-A: the
+  ownship and intruder encoders, the bilinear attention scores and context over the K intruders, W2, the
+  two trunk layers and the head. K is the actual K of the work done: in collection the env's full cap K
+  on every aircraft slot (the collector runs the actor on the padded [E, M, K] batch, empty slots
+  included), in the update each minibatch's trimmed K (replayed exactly from the minibatch generator) on
+  the valid agent-steps only, times 3 (forward + backward) times the epochs;
+- prints the achieved FLOP rate and its fraction of the measured matmul rate.
+
+An agent-step is one decision of one active aircraft. The machine may be shared: the load average at the
+start and end is part of the result. Prints a table on stderr and the JSON line on stdout (also
+<out>/result.json, default runs/benchmark_train/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run from a checkout without installing too
+
+from atc_torchrl.utils.report import emit_result, setup_logging  # noqa: E402
+
+
+# ----- machine ---------------------------------------------------------------------------------------------
+def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
+    """Best GFLOP/s of torch.mm(n x n, n x n) over `reps` runs after one warm-up."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def loadavg() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
+# ----- the network's arithmetic ----------------------------------------------------------------------------
+def d2mav_a_flops(model: dict, k: float) -> float:
+    """FLOPs of one forward pass of D2MAV-A for one agent-step with k intruder slots (2 per multiply-add)."""
+    e = int(model.get("enc_dim", 128))
+    a = int(model.get("attn_dim") or e)
+    h = int(model.get("hidden_dim", 256))
+    n_out = int(model.get("n_actions", 3)) + 1
+    macs = (
+        5 * e  # ownship encoder
+        + k * 7 * e  # intruder encoder, every intruder slot
+        + e * e  # q = W1^T s
+        + k * e  # scores q . h_i
+        + k * e  # context sum_i eta_i h_i
+        + e * a  # W2
+        + (e + a) * h + h * h  # trunk
+        + h * n_out  # head: 3 logits + value
+    )
+    return 2.0 * macs
+
+
+def minibatch_ks(flat, algo: dict, state: torch.Tensor) -> list[tuple[int, int]]:
+    """(rows, K) of every minibatch ppo_update will run, replayed from a copy of its generator state."""
+    g = torch.Generator()
+    g.set_state(state)
+    counts = flat.get("intruder_mask").sum(-1)
+    n = counts.shape[0]
+    out = []
+    for _ in range(int(algo["epochs"])):
+        for idx in torch.randperm(n, generator=g).split(int(algo["minibatch_size"])):
+            if idx.numel() >= 2:
+                out.append((idx.numel(), max(int(counts[idx].max()), 1)))
+    return out
+
+
+# ----- instrumented run ------------------------------------------------------------------------------------
+class Probe:
+    """Wraps the loop's add_advantages and ppo_update (names looked up by train() at call time) to time
+    each phase and record the shapes of the work."""
+
+    def __init__(self, loop, cfg: dict):
+        self.loop, self.cfg, self.iters = loop, cfg, []
+        self._gae, self._ppo = loop.add_advantages, loop.ppo_update
+        self.t_last = None
+
+    def __enter__(self):
+        self.loop.add_advantages, self.loop.ppo_update = self.add_advantages, self.ppo_update
+        self.t_last = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.loop.add_advantages, self.loop.ppo_update = self._gae, self._ppo
+
+    def add_advantages(self, batch, *args, **kwargs):
+        t0 = time.perf_counter()
+        out = self._gae(batch, *args, **kwargs)
+        done = batch.get(("next", "done")).squeeze(-1)
+        steps = batch.get(("next", "stats", "steps"))[done]
+        mask = batch.get(("agents", "mask"))
+        real_k = batch.get(("agents", "intruder_mask")).sum(-1)[mask]
+        self.iters.append({
+            "collect_s": t0 - self.t_last,
+            "gae_s": time.perf_counter() - t0,
+            "frames": batch.numel(),
+            "slots": mask.shape[-1],
+            "k_cap": batch.get(("agents", "intruder_mask")).shape[-1],
+            "gae_rows": batch.shape[0] * mask.shape[-1],
+            "agent_steps": int(mask.sum()),
+            "episodes": int(done.sum()),
+            "episode_steps": steps.tolist(),
+            "real_k_mean": float(real_k.float().mean()) if real_k.numel() else 0.0,
+            "real_k_max": int(real_k.max()) if real_k.numel() else 0,
+        })
+        return out
+
+    def ppo_update(self, loss, optim, flat, algo, generator):
+        mbs = minibatch_ks(flat, algo, generator.get_state())
+        t0 = time.perf_counter()
+        out = self._ppo(loss, optim, flat, algo, generator)
+        t1 = time.perf_counter()
+        self.iters[-1].update(update_s=t1 - t0, minibatches=mbs)
+        self.t_last = t1  # the next collection starts about now (weights sync, logging: tiny)
+        return out
+
+
+def compose(overrides: list[str]) -> dict:
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = hcompose("config", overrides=overrides)
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--iterations", type=int, default=6, help="PPO iterations in all (default 6)")
+    p.add_argument("--warmup", type=int, default=1, help="first iterations left out of the rates (default 1)")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast in the update (algo.bf16=true)")
+    p.add_argument("--workers", type=int, default=0, help="collector worker processes (0 = in-process)")
+    p.add_argument("--threads", type=int, default=None, help="learner torch threads (default: the config's)")
+    p.add_argument("--out", default="runs/benchmark_train")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. +case=B model.hidden_dim=64")
+    a = p.parse_args()
+    log = setup_logging()
+    if a.iterations <= a.warmup:
+        p.error(f"--iterations ({a.iterations}) must exceed --warmup ({a.warmup})")
+
+    from atc_torchrl.errors import ConfigError
+    from atc_torchrl.training import loop
+
+    overrides = [
+        f"train.iterations={a.iterations}", "train.episodes=null", "train.minutes=null",
+        f"collector.workers={a.workers}", f"algo.bf16={str(a.bf16).lower()}", "logger.wandb.enabled=false",
+        "checkpoint.every=0", "convergence.stop=false",
+        *([f"threads={a.threads}"] if a.threads else []), *a.overrides,
+    ]
+    try:
+        cfg = compose(overrides)
+    except Exception as exc:  # hydra's override / missing-key errors
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    load0 = loadavg()
+    torch.set_num_threads(int(cfg["threads"]))
+    log.info("matmul rate, %d threads (2048^3 torch.mm, best of 5) ...", torch.get_num_threads())
+    peak = {"fp32": matmul_rate(torch.float32), "bf16": matmul_rate(torch.bfloat16)}
+    log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])
+
+    log.info("training %d iterations (%d warm-up): case %s, model %s, %d workers, bf16 %s",
+             a.iterations, a.warmup, cfg["env"]["case"], cfg["model"]["name"], a.workers, a.bf16)
+    t0 = time.perf_counter()
+    try:
+        with Probe(loop, cfg) as probe:
+            summary = loop.train(cfg, a.out)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    total_s = time.perf_counter() - t0
+
+    its = probe.iters[a.warmup:]
+    if not its:
+        print("error: no measured iteration ran", file=sys.stderr)
+        sys.exit(1)
+    model = cfg["model"]
+    flops_ok = model["name"] == "d2mav_a"
+    sums = {k: sum(it[k] for it in its) for k in ("collect_s", "gae_s", "update_s", "frames", "agent_steps", "episodes")}
+    wall = sums["collect_s"] + sums["gae_s"] + sums["update_s"]
+    ep_steps = [s for it in probe.iters for s in it["episode_steps"]]
+    mean_ep_steps = statistics.fmean(ep_steps) if ep_steps else None
+    result = {
+        "case": cfg["env"]["case"], "model": model["name"], "enc_dim": model.get("enc_dim"),
+        "hidden_dim": model.get("hidden_dim"), "aircraft": cfg["env"]["aircraft"], "workers": a.workers,
+        "parallel_episodes": cfg["collector"]["parallel_episodes"], "steps": cfg["collector"]["steps"],
+        "epochs": cfg["algo"]["epochs"], "minibatch_size": cfg["algo"]["minibatch_size"], "bf16": a.bf16,
+        "threads": int(cfg["threads"]), "iterations": len(probe.iters), "measured_iterations": len(its),
+        "agent_steps_per_s": round(sums["agent_steps"] / wall),
+        # episode-equivalents: env steps per second over the mean episode length (as the training loop logs)
+        "episodes_per_s": round(sums["frames"] / wall / mean_ep_steps, 3) if mean_ep_steps else None,
+        "episodes_finished_per_s": round(sums["episodes"] / wall, 3),
+        "mean_episode_steps": round(mean_ep_steps, 1) if mean_ep_steps else None,
+        "iteration_s": round(wall / len(its), 3),
+        "collect_s": round(sums["collect_s"] / len(its), 3),
+        "gae_s": round(sums["gae_s"] / len(its), 3),
+        "update_s": round(sums["update_s"] / len(its), 3),
+        "collect_fraction": round(sums["collect_s"] / wall, 3),
+        "update_fraction": round(sums["update_s"] / wall, 3),
+        "collect_agent_steps_per_s": round(sums["agent_steps"] / sums["collect_s"]),
+        "update_agent_steps_per_s": round(sums["agent_steps"] * cfg["algo"]["epochs"] / sums["update_s"]),
+        "agent_steps_per_iteration": round(sums["agent_steps"] / len(its)),
+        "real_intruders_mean": round(statistics.fmean(it["real_k_mean"] for it in its), 2),
+        "real_intruders_max": max(it["real_k_max"] for it in its),
+        "k_cap": its[0]["k_cap"],
+        "matmul_gflops": {k: round(v, 1) for k, v in peak.items()},
+        "loadavg_start": load0, "loadavg_end": loadavg(),
+        "total_s": round(total_s, 1), "train_result": summary, "out": a.out,
+    }
+    if flops_ok:
+        collect_f = sum(d2mav_a_flops(model, it["k_cap"]) * it["frames"] * it["slots"] for it in its)
+        gae_f = sum(d2mav_a_flops(model, it["k_cap"]) * it["gae_rows"] for it in its)
+        update_f = sum(3 * d2mav_a_flops(model, k) * rows for it in its for rows, k in it["minibatches"])
+        ks = [k for it in its for _, k in it["minibatches"]]
+        dtype = "bf16" if a.bf16 else "fp32"
+        rate = lambda f, s: f / s / 1e9  # noqa: E731
+        result.update({
+            "flops_per_agent_step_forward": round(d2mav_a_flops(model, statistics.fmean(ks) if ks else 1)),
+            "flops_per_agent_step_forward_kcap": round(d2mav_a_flops(model, its[0]["k_cap"])),
+            "minibatch_k_mean": round(statistics.fmean(ks), 2) if ks else None,
+            "flops_per_agent_step_total": round((collect_f + gae_f + update_f) / sums["agent_steps"]),
+            "gflops_per_iteration": {"collect": round(collect_f / len(its) / 1e9, 2),
+                                     "gae": round(gae_f / len(its) / 1e9, 2),
+                                     "update": round(update_f / len(its) / 1e9, 2)},
+            "achieved_gflops": {"loop": round(rate(collect_f + gae_f + update_f, wall), 2),
+                                "collect": round(rate(collect_f, sums["collect_s"]), 2),
+                                "update": round(rate(update_f, sums["update_s"]), 2)},
+            "fraction_of_matmul": {"loop_vs_fp32": round(rate(collect_f + gae_f + update_f, wall) / peak["fp32"], 4),
+                                   "collect_vs_fp32": round(rate(collect_f, sums["collect_s"]) / peak["fp32"], 4),
+                                   f"update_vs_{dtype}": round(rate(update_f, sums["update_s"]) / peak[dtype], 4)},
+        })
+    else:
+        log.info("FLOP count is implemented for d2mav_a only: skipped for %s", model["name"])
+    table(result)
+    emit_result(result, a.out)
+
+
+def table(r: dict):
+    lines = [
+        f"PPO loop, case {r['case']}, {r['model']} ({r['enc_dim']}/{r['hidden_dim']}), {r['workers']} workers, "
+        f"{r['parallel_episodes']} x {r['steps']} steps/iteration, {r['epochs']} epochs, bf16 {r['bf16']}, "
+        f"{r['threads']} threads, load {r['loadavg_start']} -> {r['loadavg_end']}",
+        f"  {r['agent_steps_per_s']:>9} agent-steps/s   {r['episodes_per_s']} episodes/s "
+        f"({r['episodes_finished_per_s']} finished/s, mean episode {r['mean_episode_steps']} steps)",
+        f"  iteration {r['iteration_s']:.2f} s = collect {r['collect_s']:.2f} s ({100 * r['collect_fraction']:.0f}%)"
+        f" + GAE {r['gae_s']:.2f} s + update {r['update_s']:.2f} s ({100 * r['update_fraction']:.0f}%)",
+        f"  collect {r['collect_agent_steps_per_s']} agent-steps/s; update {r['update_agent_steps_per_s']} "
+        f"agent-step-epochs/s; real intruders mean {r['real_intruders_mean']} max {r['real_intruders_max']} "
+        f"(K cap {r['k_cap']})",
+        f"  matmul 2048^3: fp32 {r['matmul_gflops']['fp32']} GFLOP/s, bf16 {r['matmul_gflops']['bf16']} GFLOP/s",
+    ]
+    if "achieved_gflops" in r:
+        g, f = r["achieved_gflops"], r["fraction_of_matmul"]
+        lines += [
+            f"  network FLOPs/agent-step forward: {r['flops_per_agent_step_forward']} at minibatch K "
+            f"{r['minibatch_k_mean']}, {r['flops_per_agent_step_forward_kcap']} at K cap; all work per agent-step "
+            f"{r['flops_per_agent_step_total']}",
+            f"  achieved: loop {g['loop']} GFLOP/s, collect {g['collect']}, update {g['update']}; fraction of "
+            + ", ".join(f"{k} {100 * v:.2f}%" for k, v in f.items()),
+        ]
+    sys.stderr.write("\n".join(lines) + "\n")
+    sys.stderr.flush()
+
+
+if __name__ == "__main__":
+    main()
