@@ -3,6 +3,7 @@
     python train.py                                  # case A, a short default budget
     python train.py +case=C collector.workers=30     # the paper's 30 parallel workers, case C
     python train.py -m +case=A,B algo.lr=1e-4,3e-4   # a Hydra sweep
+    python train.py -m hydra/sweeper=score 'algo.lr=interval(1e-5,1e-3)'   # optuna (the optuna extra)
     python train.py resume=runs/.../checkpoints/last.pt
 The run directory holds config.yaml, csv/, wandb/, checkpoints/ and result.json; the last stdout line is the
 result JSON.
@@ -23,8 +24,9 @@ def main(cfg: DictConfig) -> float:
     setup_logging()
     run_dir = HydraConfig.get().runtime.output_dir
     result = train(OmegaConf.to_container(cfg, resolve=True), run_dir)
-    emit_result(result, run_dir)
-    return result["score_rolling"]  # the sweep objective (optuna sweeper)
+    result = emit_result(result, run_dir)  # NaN -> null
+    # The sweep objective (optuna): the final rolling score; 0 when no episode finished within the budget.
+    return result["score_rolling"] if result["score_rolling"] is not None else 0.0
 
 
 if __name__ == "__main__":

@@ -203,7 +203,7 @@ def test_actor_writes_logits_value_action_and_log_prob():
 def test_ppo_loss_runs_the_trunk_once_and_trains_it_through_the_critic(name):
     torch.manual_seed(0)
     actor, critic = make_actor_critic(name, **SMALL)
-    net = actor.module[0].module
+    net = actor.module[0].module.net  # the network inside ActiveSlotsNet
     td = _batch(actor)
     td["agents", "state_value"] = torch.full_like(td["agents", "state_value"], 1e3)  # stale: must not be used
     loss = _loss(actor, critic)

@@ -24,6 +24,7 @@ critic run the net itself, so it never silently reuses a stale value: it is also
 """
 
 import torch
+from torch import nn
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch.distributions import Categorical
 from torchrl.modules import ProbabilisticActor
@@ -50,10 +51,47 @@ NETS = {
 
 
 def make_net(name="d2mav_a", **net_kwargs):
+    from atc_torchrl.errors import ConfigError
+
     if name not in NETS:
-        raise ValueError(f"unknown model {name!r}; choose one of {sorted(NETS)}")
+        raise ConfigError(f"model.name = {name!r}: unknown; choose one of {sorted(NETS)}")
     cls, defaults = NETS[name]
-    return cls(**{**defaults, **net_kwargs})
+    try:
+        return cls(**{**defaults, **net_kwargs})
+    except TypeError as exc:
+        raise ConfigError(f"model {name}: {exc}") from None
+
+
+def trim_intruders(intruders, intruder_mask):
+    """Drop trailing intruder columns that hold no real intruder anywhere in the batch (padding is exact)."""
+    real = intruder_mask.reshape(-1, intruder_mask.shape[-1]).any(0).nonzero()
+    k = int(real.max()) + 1 if real.numel() else 1
+    return intruders[..., :k, :], intruder_mask[..., :k]
+
+
+class ActiveSlotsNet(nn.Module):
+    """Runs the network only on active aircraft slots, with intruder padding trimmed to the batch.
+
+    On case A about 2/3 of the slots are empty at any instant and most intruder columns are padding; the
+    outputs for empty slots are zeros (uniform logits, value 0), which nothing downstream uses.
+    """
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, observation, intruders, intruder_mask, mask):
+        lead = mask.shape
+        idx = mask.reshape(-1).nonzero().squeeze(-1)
+        obs = observation.reshape(-1, observation.shape[-1])[idx]
+        intr = intruders.reshape(-1, *intruders.shape[-2:])[idx]
+        imask = intruder_mask.reshape(-1, intruder_mask.shape[-1])[idx]
+        intr, imask = trim_intruders(intr, imask)
+        logits, value = self.net(obs, intr, imask)
+        n = mask.numel()
+        full_logits = logits.new_zeros(n, logits.shape[-1]).index_copy(0, idx, logits)
+        full_value = value.new_zeros(n, value.shape[-1]).index_copy(0, idx, value)
+        return full_logits.view(*lead, -1), full_value.view(*lead, -1)
 
 
 class SharedValueCritic(TensorDictModuleBase):
@@ -76,8 +114,8 @@ def make_actor_critic(name="d2mav_a", **net_kwargs):
     """-> (actor, critic) sharing one network. actor(td) writes ("agents", "logits" / "state_value" /
     "action" / "action_log_prob"); use the critic as ClipPPOLoss's critic and as GAE's value network."""
     body = TensorDictModule(
-        make_net(name, **net_kwargs),
-        in_keys=[OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY],
+        ActiveSlotsNet(make_net(name, **net_kwargs)),
+        in_keys=[OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY, MASK_KEY],
         out_keys=[LOGITS_KEY, VALUE_KEY],
     )
     actor = ProbabilisticActor(

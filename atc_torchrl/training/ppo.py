@@ -48,7 +48,7 @@ def add_advantages(batch: TensorDict, body, gamma: float, lmbda: float) -> Tenso
     bootstrapped, and at an episode's end every slot is done, so partial resets inside the batch are safe.
     """
     value = batch.get(VALUE_KEY)  # [E, T, M, 1]
-    last = batch.get("next")[:, -1].select(OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY).clone()
+    last = batch.get("next")[:, -1].select(OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY, MASK_KEY).clone()
     last_value = body(last).get(VALUE_KEY)
     next_value = torch.cat([value[:, 1:], last_value.unsqueeze(1)], dim=1)
     nxt = batch.get("next")
@@ -70,16 +70,6 @@ def valid_entries(batch: TensorDict) -> TensorDict:
     return flat
 
 
-def trim_padding(agents: TensorDict) -> TensorDict:
-    """Cut the intruder dimension to the largest real count (the env packs real intruders first)."""
-    k = int(agents.get("intruder_mask").sum(-1).max()) if agents.numel() else 0
-    k = max(k, 1)
-    out = agents.clone(False)
-    out.set("intruders", agents.get("intruders")[:, :k])
-    out.set("intruder_mask", agents.get("intruder_mask")[:, :k])
-    return out
-
-
 def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torch.Generator) -> dict:
     """Epochs of shuffled minibatches over the flat valid entries; returns mean losses and diagnostics."""
     n = flat.batch_size[0]
@@ -92,7 +82,7 @@ def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torc
         for idx in perm.split(algo.minibatch_size):
             if idx.numel() < 2:
                 continue
-            agents = trim_padding(flat[idx])
+            agents = flat[idx]  # the network trims intruder padding per minibatch (ActiveSlotsNet)
             td = TensorDict(agents=agents, batch_size=[idx.numel()])
             with autocast:
                 out = loss(td)
