@@ -11,10 +11,10 @@ which include torch.compile and allocator warm-up, are left out of the rates). T
   a few repetitions, on the same thread count as the learner;
 - counts the network's FLOPs (2 per multiply-add) per forward pass of one agent-step for D2MAV-A: the
   ownship and intruder encoders, the bilinear attention scores and context over the K intruders, W2, the
-  two trunk layers and the head. K is the actual K of the work done: in collection the env's full cap K
-  on every aircraft slot (the collector runs the actor on the padded [E, M, K] batch, empty slots
-  included), in the update each minibatch's trimmed K (replayed exactly from the minibatch generator) on
-  the valid agent-steps only, times 3 (forward + backward) times the epochs;
+  two trunk layers and the head. Every call of the network is recorded (a forward hook: rows and K as
+  actually computed, so padding and empty slots count where the code computes them), in collection, GAE
+  and the update; a call with gradients counts 3x (forward + backward). With worker processes the
+  collection runs elsewhere and is estimated as one forward per agent-step at the batch's largest K;
 - prints the achieved FLOP rate and its fraction of the measured matmul rate.
 
 An agent-step is one decision of one active aircraft. The machine may be shared: the load average at the
@@ -79,41 +79,50 @@ def d2mav_a_flops(model: dict, k: float) -> float:
     return 2.0 * macs
 
 
-def minibatch_ks(flat, algo: dict, state: torch.Tensor) -> list[tuple[int, int]]:
-    """(rows, K) of every minibatch ppo_update will run, replayed from a copy of its generator state."""
-    g = torch.Generator()
-    g.set_state(state)
-    counts = flat.get("intruder_mask").sum(-1)
-    n = counts.shape[0]
-    out = []
-    for _ in range(int(algo["epochs"])):
-        for idx in torch.randperm(n, generator=g).split(int(algo["minibatch_size"])):
-            if idx.numel() >= 2:
-                out.append((idx.numel(), max(int(counts[idx].max()), 1)))
-    return out
-
-
 # ----- instrumented run ------------------------------------------------------------------------------------
 class Probe:
-    """Wraps the loop's add_advantages and ppo_update (names looked up by train() at call time) to time
-    each phase and record the shapes of the work."""
+    """Wraps the loop's add_advantages and ppo_update (names looked up by train() at call time) to time each
+    phase and record the shapes of the work; a global forward hook counts every call of the network."""
 
-    def __init__(self, loop, cfg: dict):
-        self.loop, self.cfg, self.iters = loop, cfg, []
-        self._gae, self._ppo = loop.add_advantages, loop.ppo_update
-        self.t_last = None
+    def __init__(self, loop, model: dict):
+        from atc_torchrl.models.common import IntruderPolicyNet
+
+        self.loop, self.model, self.iters, self.phase = loop, model, [], "collect"
+        self._gae, self._ppo, self._net_cls = loop.add_advantages, loop.ppo_update, IntruderPolicyNet
+        self.t_last, self.hook = None, None
+        self.work = self._fresh()
+
+    @staticmethod
+    def _fresh():
+        return {p: {"flops": 0.0, "rows": 0, "k_rows": 0} for p in ("collect", "gae", "update")}
+
+    def _on_forward(self, module, args, output):
+        if not isinstance(module, self._net_cls) or len(args) < 2:
+            return
+        obs, intr = args[0], args[1]
+        rows, k = obs.reshape(-1, obs.shape[-1]).shape[0], max(intr.shape[-2], 1)
+        w = self.work[self.phase]
+        w["flops"] += rows * d2mav_a_flops(self.model, k) * (3 if torch.is_grad_enabled() else 1)
+        w["rows"] += rows
+        w["k_rows"] += rows * k
 
     def __enter__(self):
         self.loop.add_advantages, self.loop.ppo_update = self.add_advantages, self.ppo_update
+        self.hook = torch.nn.modules.module.register_module_forward_hook(self._on_forward)
         self.t_last = time.perf_counter()
         return self
 
     def __exit__(self, *exc):
         self.loop.add_advantages, self.loop.ppo_update = self._gae, self._ppo
+        self.hook.remove()
 
     def add_advantages(self, batch, *args, **kwargs):
         t0 = time.perf_counter()
-        out = self._gae(batch, *args, **kwargs)
+        self.phase = "gae"
+        try:
+            out = self._gae(batch, *args, **kwargs)
+        finally:
+            self.phase = "collect"
         done = batch.get(("next", "done")).squeeze(-1)
         steps = batch.get(("next", "stats", "steps"))[done]
         mask = batch.get(("agents", "mask"))
@@ -122,9 +131,7 @@ class Probe:
             "collect_s": t0 - self.t_last,
             "gae_s": time.perf_counter() - t0,
             "frames": batch.numel(),
-            "slots": mask.shape[-1],
             "k_cap": batch.get(("agents", "intruder_mask")).shape[-1],
-            "gae_rows": batch.shape[0] * mask.shape[-1],
             "agent_steps": int(mask.sum()),
             "episodes": int(done.sum()),
             "episode_steps": steps.tolist(),
@@ -134,11 +141,15 @@ class Probe:
         return out
 
     def ppo_update(self, loss, optim, flat, algo, generator):
-        mbs = minibatch_ks(flat, algo, generator.get_state())
         t0 = time.perf_counter()
-        out = self._ppo(loss, optim, flat, algo, generator)
+        self.phase = "update"
+        try:
+            out = self._ppo(loss, optim, flat, algo, generator)
+        finally:
+            self.phase = "collect"
         t1 = time.perf_counter()
-        self.iters[-1].update(update_s=t1 - t0, minibatches=mbs)
+        self.iters[-1].update(update_s=t1 - t0, work=self.work)  # collect: since the last update ended
+        self.work = self._fresh()
         self.t_last = t1  # the next collection starts about now (weights sync, logging: tiny)
         return out
 
@@ -191,7 +202,7 @@ def main():
              a.iterations, a.warmup, cfg["env"]["case"], cfg["model"]["name"], a.workers, a.bf16)
     t0 = time.perf_counter()
     try:
-        with Probe(loop, cfg) as probe:
+        with Probe(loop, cfg["model"]) as probe:
             summary = loop.train(cfg, a.out)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -236,16 +247,25 @@ def main():
         "total_s": round(total_s, 1), "train_result": summary, "out": a.out,
     }
     if flops_ok:
-        collect_f = sum(d2mav_a_flops(model, it["k_cap"]) * it["frames"] * it["slots"] for it in its)
-        gae_f = sum(d2mav_a_flops(model, it["k_cap"]) * it["gae_rows"] for it in its)
-        update_f = sum(3 * d2mav_a_flops(model, k) * rows for it in its for rows, k in it["minibatches"])
-        ks = [k for it in its for _, k in it["minibatches"]]
+        def phase(name):
+            return {k: sum(it["work"][name][k] for it in its) for k in ("flops", "rows", "k_rows")}
+
+        col, gae, upd = phase("collect"), phase("gae"), phase("update")
+        collect_estimated = col["rows"] == 0  # worker processes: their network calls are not seen here
+        if collect_estimated:
+            col = {"flops": sum(it["agent_steps"] * d2mav_a_flops(model, max(it["real_k_max"], 1)) for it in its),
+                   "rows": sums["agent_steps"], "k_rows": 0}
+        collect_f, gae_f, update_f = col["flops"], gae["flops"], upd["flops"]
+        k_upd = upd["k_rows"] / upd["rows"] if upd["rows"] else 1.0
         dtype = "bf16" if a.bf16 else "fp32"
         rate = lambda f, s: f / s / 1e9  # noqa: E731
         result.update({
-            "flops_per_agent_step_forward": round(d2mav_a_flops(model, statistics.fmean(ks) if ks else 1)),
+            "flops_per_agent_step_forward": round(d2mav_a_flops(model, k_upd)),
             "flops_per_agent_step_forward_kcap": round(d2mav_a_flops(model, its[0]["k_cap"])),
-            "minibatch_k_mean": round(statistics.fmean(ks), 2) if ks else None,
+            "update_k_mean": round(k_upd, 2),
+            "collect_rows_per_agent_step": round(col["rows"] / sums["agent_steps"], 3),
+            "collect_k_mean": round(col["k_rows"] / col["rows"], 2) if col["k_rows"] else None,
+            "collect_flops_estimated": collect_estimated,
             "flops_per_agent_step_total": round((collect_f + gae_f + update_f) / sums["agent_steps"]),
             "gflops_per_iteration": {"collect": round(collect_f / len(its) / 1e9, 2),
                                      "gae": round(gae_f / len(its) / 1e9, 2),
@@ -280,8 +300,10 @@ def table(r: dict):
     if "achieved_gflops" in r:
         g, f = r["achieved_gflops"], r["fraction_of_matmul"]
         lines += [
-            f"  network FLOPs/agent-step forward: {r['flops_per_agent_step_forward']} at minibatch K "
-            f"{r['minibatch_k_mean']}, {r['flops_per_agent_step_forward_kcap']} at K cap; all work per agent-step "
+            f"  network FLOPs/agent-step forward: {r['flops_per_agent_step_forward']} at the update's mean K "
+            f"{r['update_k_mean']} ({r['flops_per_agent_step_forward_kcap']} at K cap); collection runs "
+            f"{r['collect_rows_per_agent_step']} rows/agent-step at K {r['collect_k_mean']}"
+            f"{' (estimated: workers)' if r['collect_flops_estimated'] else ''}; all work per agent-step "
             f"{r['flops_per_agent_step_total']}",
             f"  achieved: loop {g['loop']} GFLOP/s, collect {g['collect']}, update {g['update']}; fraction of "
             + ", ".join(f"{k} {100 * v:.2f}%" for k, v in f.items()),

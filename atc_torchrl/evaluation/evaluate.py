@@ -98,7 +98,7 @@ def _yaml_value(key: str, value: str):
 def policy_from_payload(payload: dict, path, greedy: bool = True, seed: int | None = None, device="cpu"):
     """Rebuild the network of a checkpoint from its config and load the actor's weights -> (LogitsPolicy, cfg)."""
     from atc_torchrl.evaluation.rollout import LogitsPolicy
-    from atc_torchrl.models import make_actor_critic
+    from atc_torchrl.models import make_net
     from atc_torchrl.training.checkpoint import load_model_weights
 
     cfg = checkpoint_config(payload, path)
@@ -107,19 +107,36 @@ def policy_from_payload(payload: dict, path, greedy: bool = True, seed: int | No
     if name is None:
         raise ConfigError(f"checkpoint {path}: its config has no model.name")
     try:
-        actor, _ = make_actor_critic(name, **model)
+        net = make_net(name, **model)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"checkpoint {path}: cannot rebuild its model {name!r} ({exc})") from None
     state = payload.get("loss")
     if not isinstance(state, dict):
         raise ConfigError(f"checkpoint {path}: holds no network weights (no 'loss' state)")
-    weights = {k[len(ACTOR_PREFIX):]: v for k, v in state.items() if k.startswith(ACTOR_PREFIX)}
-    if not weights:
-        raise ConfigError(f"checkpoint {path}: its 'loss' state holds no actor weights ({ACTOR_PREFIX}*)")
-    load_model_weights(actor, weights, path)
-    net = actor.module[0].module  # ProbabilisticActor -> body (TensorDictModule) -> the network
+    load_model_weights(net, actor_weights(state, net, path), path)
     net.eval().to(device)
     return LogitsPolicy(net, greedy=greedy, seed=seed), cfg
+
+
+def actor_weights(state: dict, net: torch.nn.Module, path) -> dict:
+    """The bare network's weights out of a ClipPPOLoss state dict.
+
+    The actor's parameters sit under "actor_network_params." followed by the path of the network inside the
+    actor (e.g. "module.0.module." for ProbabilisticActor -> TensorDictModule -> net, with one more level
+    where the net is wrapped); that inner prefix is found from the network's own last parameter name, so
+    any wrapping of the network inside the actor loads the same way."""
+    actor = {k[len(ACTOR_PREFIX):]: v for k, v in state.items() if k.startswith(ACTOR_PREFIX)}
+    if not actor:
+        raise ConfigError(f"checkpoint {path}: its 'loss' state holds no actor weights ({ACTOR_PREFIX}*)")
+    probe = next(reversed(net.state_dict()))  # e.g. "W2.weight"
+    hits = sorted((k for k in actor if k == probe or k.endswith("." + probe)), key=len)
+    if not hits:
+        raise ConfigError(
+            f"checkpoint {path}: its network does not match its model config (no {probe!r} among the actor's "
+            "weights); it was written by another version of atc-torchrl"
+        )
+    prefix = hits[0][: len(hits[0]) - len(probe)]
+    return {k[len(prefix):]: v for k, v in actor.items() if k.startswith(prefix)}
 
 
 def checkpoint_config(payload: dict, path) -> dict:
@@ -199,16 +216,17 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
 
 def evaluate(argv: list[str]) -> dict:
     """The whole command: parse, build, play, report. Returns the result dict (already emitted)."""
+    from atc_torchrl.envs import EnvConfig
     from atc_torchrl.training.checkpoint import load_checkpoint
+    from atc_torchrl.training.loop import resolve_env_cfg
     from atc_torchrl.utils.report import emit_result
+    from atc_torchrl.utils.seeding import derive_seed
 
     opts, env_over = parse_args(argv)
     if opts["checkpoint"] is not None:
         payload = load_checkpoint(opts["checkpoint"])
         cfg = checkpoint_config(payload, opts["checkpoint"])
         seed = opts["seed"] if opts["seed"] is not None else int(cfg.get("seed", 0))
-        from atc_torchrl.utils.seeding import derive_seed
-
         policy, cfg = policy_from_payload(payload, opts["checkpoint"], opts["greedy"],
                                           derive_seed(seed, "eval/actions"), opts["device"])
         env_cfg = dict(cfg["env"])
@@ -217,8 +235,6 @@ def evaluate(argv: list[str]) -> dict:
                 "trained_iterations": int(counters.get("iteration", 0)),
                 "trained_agent_steps": int(counters.get("agent_steps", 0))}
     else:
-        from atc_torchrl.utils.seeding import derive_seed
-
         seed = opts["seed"] if opts["seed"] is not None else 0
         policy = scripted_policy(opts["policy"], derive_seed(seed, "eval/actions"))
         env_cfg = default_env_cfg()
@@ -230,6 +246,7 @@ def evaluate(argv: list[str]) -> dict:
         env_cfg["case"] = opts["case"]
     if opts["aircraft"] is not None:
         env_cfg["aircraft"] = opts["aircraft"]
+    EnvConfig.from_dict(resolve_env_cfg(env_cfg, opts["num_envs"]))  # a bad env.FIELD fails before any work
     out = Path(opts["out"]) if opts["out"] else default_out(opts, env_cfg["case"], env_cfg["aircraft"])
 
     greedy = opts["greedy"] if what["policy"] == "checkpoint" else None
@@ -259,7 +276,7 @@ def write_episodes(path: Path, raw: dict, n: int):
 def print_table(r: dict):
     af = r["action_fraction"]
     rows = [
-        ("policy", r["checkpoint"] or r["policy"]) if r["policy"] == "checkpoint" else ("policy", r["policy"]),
+        ("policy", r["checkpoint"] or r["policy"]),
         ("setting", f"case {r['case']}, {r['aircraft']} aircraft, {r['episodes']} episodes, "
                     f"{ {True: 'greedy', False: 'sampled', None: 'scripted'}[r['greedy']] }, seed {r['seed']}"),
         ("score", f"mean {r['score_mean']:.3f}  std {r['score_std']:.3f}  median {r['score_median']:g}"
@@ -284,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(__doc__)
         return 0
     setup_logging()
+    for h in log.handlers:  # log to the stderr of now (an earlier setup_logging may have bound another one)
+        if type(h) is logging.StreamHandler:
+            h.stream = sys.stderr  # not setStream: it flushes the old stream, which may be closed
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     t0 = time.perf_counter()
     try:

@@ -1,0 +1,136 @@
+"""Evaluation entry point: scripted floors and a tiny trained checkpoint end to end, greedy determinism, the
+network rebuilt from the checkpoint equals the trained actor, and one clear error (exit code 2) for a bad
+checkpoint or argument."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from atc_torchrl import make_env
+from atc_torchrl.evaluation.evaluate import main, parse_args, policy_from_payload
+from atc_torchrl.errors import ConfigError
+from atc_torchrl.training.checkpoint import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ["env.arrival_min_s=36", "env.arrival_max_s=60"]  # short episodes (~90 steps with 4 aircraft)
+FIELDS = {"policy", "case", "aircraft", "episodes", "greedy", "seed", "eval_seed", "score_mean", "score_std",
+          "score_median", "los_aircraft_per_episode", "los_pairs_per_episode", "action_fraction",
+          "action_counts", "speed_changes_per_aircraft", "agent_steps", "out"}
+
+
+def _run(argv, capsys) -> tuple[int, dict | None, str]:
+    rc = main(argv)
+    cap = capsys.readouterr()
+    lines = cap.out.strip().splitlines()
+    return rc, (json.loads(lines[-1]) if rc == 0 else None), cap.err
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A 1-iteration run of a tiny network (4 aircraft, 4 episode streams, 16 steps)."""
+    from atc_torchrl.training.loop import train
+
+    overrides = ["model.enc_dim=16", "model.hidden_dim=32", "env.aircraft=4", "env.arrival_min_s=36",
+                 "env.arrival_max_s=60", "env.compile=false", "collector.parallel_episodes=4", "collector.steps=16",
+                 "train.iterations=1", "train.episodes=null", "logger.wandb.enabled=false", "threads=1", "seed=3"]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = OmegaConf.to_container(compose("config", overrides=overrides), resolve=True)
+    run_dir = tmp_path_factory.mktemp("run")
+    result = train(cfg, run_dir)
+    torch.set_num_threads(1)
+    return Path(result["checkpoint"])
+
+
+def test_hold_policy(tmp_path, capsys):
+    out = tmp_path / "hold"
+    rc, r, _ = _run(["policy=hold", "aircraft=4", "episodes=6", "num_envs=3", *SHORT, f"out={out}",
+                     "progress=false"], capsys)
+    assert rc == 0 and FIELDS <= set(r)
+    assert r["policy"] == "hold" and r["episodes"] == 6 and r["aircraft"] == 4 and r["greedy"] is None
+    assert r["action_fraction"] == {"decelerate": 0.0, "hold": 1.0, "accelerate": 0.0}
+    assert r["speed_changes_per_aircraft"] == 0.0 and r["agent_steps"] == r["action_counts"]["hold"] > 0
+    assert 0 <= r["score_mean"] <= 4 and r["los_pairs_per_episode"] >= 0
+    assert json.loads((out / "result.json").read_text()) == r
+    assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 6
+
+
+def test_checkpoint_greedy_is_deterministic(checkpoint, tmp_path, capsys):
+    base = [f"checkpoint={checkpoint}", "episodes=4", "num_envs=4", "seed=11", "progress=false"]
+    rc, a, _ = _run([*base, f"out={tmp_path / 'a'}"], capsys)
+    assert rc == 0 and FIELDS <= set(a)
+    assert a["policy"] == "checkpoint" and a["model"] == "d2mav_a" and a["greedy"] is True
+    assert a["aircraft"] == 4 and a["case"] == "A" and a["trained_iterations"] == 1  # the checkpoint's env
+    assert abs(sum(a["action_fraction"].values()) - 1) < 1e-3
+    rc, b, _ = _run([*base, f"out={tmp_path / 'b'}"], capsys)
+    assert rc == 0
+    same = ("score_mean", "score_std", "los_aircraft_per_episode", "los_pairs_per_episode", "action_counts",
+            "agent_steps", "eval_seed")
+    assert {k: a[k] for k in same} == {k: b[k] for k in same}
+    assert (tmp_path / "a" / "episodes.csv").read_text() == (tmp_path / "b" / "episodes.csv").read_text()
+    # The default directory is <run dir>/eval/<case>_<aircraft>/; overrides apply on top of the checkpoint's env.
+    rc, c, _ = _run([f"checkpoint={checkpoint}", "episodes=2", "num_envs=2", "aircraft=3", "greedy=false",
+                     "progress=false"], capsys)
+    assert rc == 0 and c["aircraft"] == 3 and c["greedy"] is False
+    assert Path(c["out"]) == checkpoint.parent.parent / "eval" / "A_3_sampled"
+    assert (Path(c["out"]) / "result.json").is_file()
+
+
+def test_rebuilt_network_matches_trained_actor(checkpoint):
+    """The policy loads the actor's weights from the ClipPPOLoss state and acts as torchrl's deterministic
+    actor would (argmax of the logits) on every active slot."""
+    from atc_torchrl.training.loop import build
+
+    payload = load_checkpoint(checkpoint)
+    policy, cfg = policy_from_payload(payload, checkpoint)
+    actor, _, loss, _ = build(cfg)
+    loss.load_state_dict(payload["loss"])
+    trained = dict(actor.named_parameters())
+    for name, p in policy.net.named_parameters():  # every weight of the rebuilt net is the trained one
+        (match,) = [v for k, v in trained.items() if k == name or k.endswith("." + name)]
+        assert torch.equal(p, match), name
+    env = make_env("A", num_envs=3, aircraft=4, seed=5, arrival_min_s=36, arrival_max_s=60)
+    td = env.reset()
+    for _ in range(12):  # into the episode, where several aircraft with intruders are active
+        td = env.step_and_maybe_reset(policy(td))[1]
+    mask = td.get(("agents", "mask"))
+    assert mask.any()
+    with torch.no_grad(), set_exploration_type(ExplorationType.MODE):
+        ref = actor(td.clone()).get(("agents", "action"))
+        ours = policy(td.clone()).get(("agents", "action"))
+    assert torch.equal(ref[mask], ours[mask])
+
+
+def test_argument_errors(capsys, tmp_path):
+    for argv, needle in (
+        (["policy=hold", "episods=3"], "unknown argument 'episods'"),
+        (["policy=hold", "episodes=0"], "episodes"),
+        (["policy=greedy"], "policy"),
+        ([], "give either checkpoint"),
+        (["policy=hold", "greedy=maybe"], "greedy"),
+        (["policy=hold", "env.aircraft_typo=3", "episodes=1", f"out={tmp_path}"], "unknown field"),
+        ([f"checkpoint={tmp_path / 'nope.pt'}"], "no such file"),
+    ):
+        rc, _, err = _run(argv, capsys)
+        assert rc == 2, argv
+        assert err.strip().splitlines()[-1].startswith("error: ") and needle in err, (argv, err)
+        assert "Traceback" not in err and "evaluating" not in err, (argv, err)  # fails before any work
+    with pytest.raises(ConfigError):
+        parse_args(["checkpoint"])
+
+
+def test_corrupt_checkpoint_exit_code(tmp_path):
+    bad = tmp_path / "last.pt"
+    bad.write_bytes(os.urandom(2048))
+    p = subprocess.run([sys.executable, "-m", "atc_torchrl.evaluate", f"checkpoint={bad}"], capture_output=True,
+                       text=True, cwd=tmp_path, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines()[-1].startswith("error: checkpoint") and "corrupt" in p.stderr
+    assert "Traceback" not in p.stderr and p.stdout == ""
