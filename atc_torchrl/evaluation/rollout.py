@@ -32,17 +32,23 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
     """
     td = env.reset()
+    # Every environment contributes the same number of episodes: keeping simply the first N to finish
+    # would favour short episodes in the last round.
+    quota = -(-episodes // env.batch_size[0])
+    taken = torch.zeros(env.batch_size[0], dtype=torch.long)
     done_stats = {k: [] for k in STAT_KEYS}
     actions = torch.zeros(3, dtype=torch.long)
     agent_steps, t0 = 0, time.perf_counter()
     bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0)
-    while len(done_stats["score"]) < episodes:
+    while len(done_stats["score"]) < episodes:  # (quota x envs >= episodes; the extra are cut below)
         td = policy(td)
         mask = td.get(("agents", "mask"))
         agent_steps += int(mask.sum())
         actions += torch.bincount(td.get(("agents", "action"))[mask].flatten().cpu(), minlength=3)
         out, td = env.step_and_maybe_reset(td)
-        done = out.get(("next", "done")).squeeze(-1)
+        done = out.get(("next", "done")).squeeze(-1).cpu()
+        done &= taken < quota
+        taken += done
         if done.any():
             stats = out.get(("next", "stats"))[done]
             for k in STAT_KEYS:
@@ -86,25 +92,21 @@ class LogitsPolicy(TensorDictModuleBase):
     """
 
     def __init__(self, net: torch.nn.Module, greedy: bool = True, seed: int | None = None):
+        from atc_torchrl.models.policy import ActiveSlotsNet
+
         super().__init__()
-        self.net, self.greedy = net, greedy
+        self.net = net if isinstance(net, ActiveSlotsNet) else ActiveSlotsNet(net)
+        self.greedy = greedy
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else torch.Generator()
         self.in_keys = [("agents", k) for k in ("observation", "intruders", "intruder_mask", "mask")]
         self.out_keys = [("agents", "action")]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        mask = td.get(("agents", "mask"))  # only active aircraft are evaluated (rows are independent)
-        action = torch.ones(mask.shape, dtype=torch.long, device=mask.device)  # empty slots: hold (ignored)
-        if mask.any():
-            imask = td.get(("agents", "intruder_mask"))[mask]
-            k = max(int(imask.sum(-1).max()), 1)
-            intr = td.get(("agents", "intruders"))[mask][:, :k]
-            logits, _ = self.net(td.get(("agents", "observation"))[mask], intr, imask[:, :k])
-            if self.greedy:
-                active = logits.argmax(-1)
-            else:
-                probs = torch.softmax(logits.float(), -1).cpu()
-                active = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
-            action[mask] = active.to(mask.device)
+        logits, _ = self.net(*(td.get(k) for k in self.in_keys))  # empty slots: zeros (their action is ignored)
+        if self.greedy:
+            action = logits.argmax(-1)
+        else:
+            probs = torch.softmax(logits.float(), -1).reshape(-1, logits.shape[-1]).cpu()
+            action = torch.multinomial(probs, 1, generator=self.generator).view(logits.shape[:-1])
         td.set(("agents", "action"), action)
         return td

@@ -145,8 +145,19 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         bar.close()
         collector.shutdown()
     save_checkpoint(run_dir / "checkpoints" / "last.pt", checkpoint_payload(cfg, loss, optim, counters, tracker, gen, env))
+    evaluation = None
+    if budget.get("eval_episodes"):  # greedy, on the evaluation seed stream (never used in training)
+        from atc_torchrl.evaluation.evaluate import evaluate_policy
+        from atc_torchrl.evaluation.rollout import LogitsPolicy
+
+        n = int(budget.eval_episodes)
+        evaluation, _ = evaluate_policy(LogitsPolicy(body.module), env_cfg, n, num_envs=min(50, n), seed=c.seed)
+        log.info("evaluation over %d fresh episodes (greedy): %.3f +- %.3f", n, evaluation["score_mean"],
+                 evaluation["score_std"])
+        loggers.log_scalars({"eval_score_mean": evaluation["score_mean"]}, step=counters["iteration"])
     loggers.close()
     return {
+        "eval": evaluation,
         "case": env_cfg["case"],
         "model": cfg["model"]["name"],
         "episodes": tracker.episodes,
