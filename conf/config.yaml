@@ -18,7 +18,7 @@ train:                # stop at whichever budget comes first (null = no limit)
   episodes: 300
   iterations: null
   minutes: null
-  eval_episodes: 0    # greedy evaluation episodes at the end (a seed stream training never uses)
+  eval_episodes: 50   # greedy evaluation episodes at the end (a seed stream training never uses); 0 = none
 
 convergence:
   window: 150         # the paper's rolling window
