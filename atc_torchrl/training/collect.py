@@ -4,6 +4,7 @@ batched environment of E episodes."""
 from __future__ import annotations
 
 import functools
+import os
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -28,6 +29,11 @@ def make_collector(env_cfg: dict, policy, workers: int, envs_per_worker: int, st
             env, policy, frames_per_batch=envs_per_worker * steps, total_frames=-1, auto_register_policy_transforms=False
         ), env
     makers = [env_factory(env_cfg, envs_per_worker, derive_seed(seed, f"train/{w}")) for w in range(workers)]
+    # Spawned workers wait for their first weights for WEIGHT_SYNC_TIMEOUT s (torchrl 0.14: 60 s; a second
+    # constant, TORCHRL_WEIGHT_SYNC_TIMEOUT, 120 s); 30 workers importing torch on 2 cores take longer than
+    # that to start. Workers read both when they import torchrl, after this process has set them.
+    for var in ("WEIGHT_SYNC_TIMEOUT", "TORCHRL_WEIGHT_SYNC_TIMEOUT"):
+        os.environ.setdefault(var, str(max(120, 30 * workers)))
     threads = torch.get_num_threads()
     collector = MultiSyncCollector(
         makers, policy, frames_per_batch=workers * envs_per_worker * steps, total_frames=-1, cat_results="stack",
