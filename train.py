@@ -9,6 +9,8 @@ The run directory holds config.yaml, csv/, wandb/, checkpoints/ and result.json;
 result JSON.
 """
 
+import sys
+
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
@@ -21,9 +23,15 @@ def main(cfg: DictConfig) -> float:
 
     from atc_torchrl.training.loop import train
 
+    from atc_torchrl.errors import ConfigError
+
     setup_logging()
     run_dir = HydraConfig.get().runtime.output_dir
-    result = train(OmegaConf.to_container(cfg, resolve=True), run_dir)
+    try:
+        result = train(OmegaConf.to_container(cfg, resolve=True), run_dir)
+    except ConfigError as exc:  # bad input: one clear line, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
     result = emit_result(result, run_dir)  # NaN -> null
     # The sweep objective (optuna): the final rolling score; 0 when no episode finished within the budget.
     return result["score_rolling"] if result["score_rolling"] is not None else 0.0

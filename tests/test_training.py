@@ -91,3 +91,11 @@ def test_sweep_runs_every_combination(tmp_path):
     assert len(results) == 4
     cases = sorted(json.loads(r.read_text())["case"] for r in results)
     assert cases == ["A", "A", "B", "B"]
+
+
+def test_train_py_bad_override_is_one_clear_error(tmp_path):
+    cmd = [sys.executable, "train.py", *TINY, "env.aircraft=0", f"hydra.run.dir={tmp_path}"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "error: env.aircraft = 0: must be a positive integer" in p.stderr
+    assert "Traceback" not in p.stderr
