@@ -17,7 +17,7 @@ from torchrl.envs import EnvBase
 from atc_torchrl.airspace import SectorSet, resolve_case
 from atc_torchrl.envs import features as F
 from atc_torchrl.envs.config import EnvConfig
-from atc_torchrl.envs.observation import encode, qualify, select_intruders
+from atc_torchrl.envs.observation import encode, qualify
 from atc_torchrl.envs.separation import FAR, closest_approach, separation_reward
 from atc_torchrl.sim.dynamics import make_dynamics
 from atc_torchrl.sim.scenario import arrival_gap_steps, draw_arrivals
