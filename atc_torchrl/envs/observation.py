@@ -5,22 +5,10 @@ All work is pairwise over the M aircraft slots of each episode: [E, M, M] tensor
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from atc_torchrl.envs import features as F
 from atc_torchrl.envs.separation import FAR, pair_valid
-
-
-@dataclass
-class Intruders:
-    index: torch.Tensor  # [E, M, K] long: slot of each selected intruder (closest first)
-    mask: torch.Tensor  # [E, M, K] bool
-    dist: torch.Tensor  # [E, M, K] nm
-    own_dx: torch.Tensor  # [E, M, K] nm, ownship's distance to the shared intersection (signed)
-    int_dx: torch.Tensor  # [E, M, K] nm, intruder's distance to it (signed)
-    overflow: torch.Tensor  # [E] number of (ownship, intruder) pairs dropped by the cap K
 
 
 def pair_geometry(sectors, route, s, pos, active):
@@ -123,16 +111,3 @@ def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, c
     pair = pair.gather(2, index.unsqueeze(-1).expand(e, m, k, 3))
     intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
     return own, intruders, maskf, index
-
-
-def select_intruders(sectors, route, s, pos, active, k: int, sel) -> Intruders:
-    """The selection rule applied to the traffic (bool `active`), capped at the closest k (eager helper)."""
-    q, dist, own_dx, int_dx, count = qualify(sectors, route, s, pos, active.float(), sel)
-    index, maskf = pack(q, dist, k, closest=True)
-    mask = maskf > 0
-
-    def take(x):
-        return x.gather(-1, index).masked_fill(~mask, 0.0)
-
-    overflow = (count - k).clamp(min=0).sum(-1).long()
-    return Intruders(index, mask, take(dist), take(own_dx), take(int_dx), overflow)
