@@ -145,6 +145,11 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         bar.close()
         collector.shutdown()
     save_checkpoint(run_dir / "checkpoints" / "last.pt", checkpoint_payload(cfg, loss, optim, counters, tracker, gen, env))
+    if tracker.episodes:
+        from atc_torchrl.evaluation.plots import learning_curve
+
+        learning_curve(tracker.stats["score"], tracker.aircraft, run_dir / "learning_curve.png", tracker.window,
+                       tracker.converged_at, f"{cfg['model']['name']} on case {env_cfg['case']}")
     evaluation = None
     if budget.get("eval_episodes"):  # greedy, on the evaluation seed stream (never used in training)
         from atc_torchrl.evaluation.evaluate import evaluate_policy
