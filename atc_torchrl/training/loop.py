@@ -132,13 +132,16 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
             bar.update(new)
             bar.set_postfix(rolling=f"{tracker.rolling():.2f}", it=counters["iteration"], refresh=False)
 
-            state = checkpoint_payload(cfg, loss, optim, counters, tracker, gen, env)
             every = int(c.checkpoint.every)
-            if every > 0 and counters["iteration"] % every == 0:
-                save_checkpoint(run_dir / "checkpoints" / "last.pt", state)
-            if tracker.episodes >= c.convergence.window and tracker.rolling() > best:
-                best = tracker.rolling()
-                save_checkpoint(run_dir / "checkpoints" / "best.pt", state)
+            save_last = every > 0 and counters["iteration"] % every == 0
+            save_best = tracker.episodes >= c.convergence.window and tracker.rolling() > best
+            if save_last or save_best:  # the payload copies the whole simulator state: build it only to save
+                state = checkpoint_payload(cfg, loss, optim, counters, tracker, gen, env)
+                if save_last:
+                    save_checkpoint(run_dir / "checkpoints" / "last.pt", state)
+                if save_best:
+                    best = tracker.rolling()
+                    save_checkpoint(run_dir / "checkpoints" / "best.pt", state)
             if _should_stop(c, tracker, counters):
                 break
     finally:
