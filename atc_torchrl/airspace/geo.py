@@ -52,3 +52,12 @@ def aeqd_inverse(x, y, center):
     lon = np.where(rho > 0, lon, l0)
     lon_deg = (np.degrees(lon) + 180.0) % 360.0 - 180.0
     return np.degrees(lat), lon_deg
+
+
+def initial_bearing_deg(lat1, lon1, lat2, lon2):
+    """Initial great-circle course (deg, 0 = north, clockwise) from point 1 to point 2."""
+    p1, l1, p2, l2 = (np.radians(np.asarray(v, dtype=np.float64)) for v in (lat1, lon1, lat2, lon2))
+    dl = l2 - l1
+    y = np.sin(dl) * np.cos(p2)
+    x = np.cos(p1) * np.sin(p2) - np.sin(p1) * np.cos(p2) * np.cos(dl)
+    return np.degrees(np.arctan2(y, x)) % 360.0

@@ -95,3 +95,18 @@ class SectorSet:
         d = self.seg_dir[route, k]
         xy = self.wp[route, k] + (s - torch.gather(cum, -1, k.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1) * d
         return (xy, d) if with_heading else xy
+
+    def project(self, route: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+        """Distance along global route (nm) of the route point nearest to xy [..., 2]: the inverse of locate.
+
+        Used to read a BlueSky position back as distance flown; the nearest segment wins (fly-by turns cut
+        corners, so a point near a vertex may belong to either segment: both give nearly the same s).
+        """
+        wp, d = self.wp[route], self.seg_dir[route]  # [..., P, 2], [..., P-1, 2]
+        cum = self.cum[route]
+        a, start, seg_len = wp[..., :-1, :], cum[..., :-1], cum[..., 1:] - cum[..., :-1]
+        rel = xy.unsqueeze(-2) - a
+        u = torch.minimum((rel * d).sum(-1).clamp_min(0.0), seg_len)
+        dist = (rel - u.unsqueeze(-1) * d).norm(dim=-1)
+        k = dist.argmin(-1, keepdim=True)
+        return (start + u).gather(-1, k).squeeze(-1)

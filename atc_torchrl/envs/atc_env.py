@@ -142,11 +142,13 @@ class ATCEnv(EnvBase):
         reset = None if tensordict is None else tensordict.get("_reset", None)
         if reset is None or self._obs is None:
             self.state = self._new_episodes(self.num_envs)
+            self._begin_episodes(None)
         else:
             idx = reset.reshape(self.num_envs).nonzero().squeeze(-1)
             if idx.numel() == 0:  # torchrl asks after any per-agent done; no episode to restart
                 return self._obs
             self.state[idx] = self._new_episodes(idx.numel())
+            self._begin_episodes(idx)
         # Restarted episodes have nothing left and are not done; the others keep their flags.
         not_done = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         self._obs = self._observe(not_done, count_overflow=self.state["t"] == 0)
@@ -186,6 +188,7 @@ class ATCEnv(EnvBase):
         st["entered"] |= entering
         start = self.sectors.locate(st["route"], torch.zeros_like(s1))
         st["pos"] = torch.where(entering.unsqueeze(-1), start, st["pos"])
+        self._sync(left_now, entering)
         episode_done = (st["entered"] & st["left"]).all(-1, keepdim=True)
         truncated = (st["t"] >= self.max_steps).unsqueeze(-1) & ~episode_done  # a safety net; never reached
         out = self._observe(episode_done | truncated, truncated)
@@ -197,9 +200,20 @@ class ATCEnv(EnvBase):
         """Kinematics over one step, every pair's closest approach during it, the distinct LOS pairs."""
         s1, v1, acc1 = self.backend.advance(s, v, action, activef > 0)
         p1 = self.sectors.locate(route, s1)
-        dpair = closest_approach(pos, p1, activef)
+        return (s1, v1, acc1, p1) + self._separation(pos, p1, activef, los_pairs)
+
+    def _separation(self, p0, p1, activef, los_pairs):
+        """Each aircraft's closest distance to any other over the step, and the distinct LOS pairs so far."""
+        dpair = closest_approach(p0, p1, activef)
         under = (dpair < self.cfg.los_nm).to(dpair.dtype).triu(1)
-        return s1, v1, acc1, p1, dpair.amin(-1), torch.maximum(los_pairs, under)
+        return dpair.amin(-1), torch.maximum(los_pairs, under)
+
+    # Backend hooks: the fast simulator is the state itself; BlueSky (envs/bluesky_env.py) mirrors the events.
+    def _begin_episodes(self, idx: torch.Tensor | None):
+        """Episodes `idx` (None: all) were just drawn into the state."""
+
+    def _sync(self, left_now: torch.Tensor, entering: torch.Tensor):
+        """After a step: aircraft that left the sector, aircraft that enter it now."""
 
     def _observe(self, episode_done, truncated=None, count_overflow=True) -> TensorDict:
         """The observation, done flags and statistics of the current state (fresh tensors, never views)."""
@@ -262,12 +276,17 @@ def make_env(
     device="cpu",
     **overrides,
 ) -> ATCEnv:
-    """The environment of the contract (shared/DESIGN.md); `overrides` are EnvConfig fields."""
+    """The environment of the contract (shared/DESIGN.md); `overrides` are EnvConfig fields.
+
+    backend: "vector" (fast, batched) or "bluesky" (BlueSky flies the traffic; num_envs must be 1).
+    """
     from atc_torchrl.errors import ConfigError
 
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ConfigError(f"num_envs = {num_envs!r}: must be a positive integer")
-    if backend != "vector":
-        raise ConfigError(f"backend = {backend!r}: available backends: 'vector' (BlueSky: see issue tracker)")
-    cfg = EnvConfig.from_dict({"case": case, "aircraft": aircraft, **overrides})
+    cfg = EnvConfig.from_dict({"case": case, "aircraft": aircraft, "backend": backend, **overrides})
+    if cfg.backend == "bluesky":
+        from atc_torchrl.envs.bluesky_env import BlueSkyEnv
+
+        return BlueSkyEnv(cfg, num_envs=num_envs, seed=seed, device=device)
     return ATCEnv(cfg, num_envs=num_envs, seed=seed, device=device)

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 from atc_torchrl.errors import ConfigError
 
+BACKENDS = ("vector", "bluesky")
 LOS_MODES = ("continuous", "instant_relevant")
 ON_LOS = ("remove", "continue")
 
@@ -37,7 +38,17 @@ class SelectionConfig:
 
 
 @dataclass(frozen=True)
+class BlueSkyConfig:
+    """The BlueSky backend (backend: bluesky)."""
+
+    dt_s: float = 1.0  # BlueSky's integration step (s); 12 s decisions take step_s / dt_s of them. Its CD
+    # checks every second. The authors ran 12 s (coarser: speed changes integrate with ~36 m error a step).
+    workdir: str | None = None  # settings and navdata cache; null: $ATC_BLUESKY_WORKDIR or ~/.cache/atc_torchrl
+
+
+@dataclass(frozen=True)
 class EnvConfig:
+    backend: str = "vector"  # vector: the fast batched simulator; bluesky: BlueSky flies it (one episode a process)
     case: str = "A"  # A, B, C, D (one of A/B/C per episode) or a path to a sector YAML file
     aircraft: int = 30  # aircraft per episode (the paper: 30; the scaling study 10..100)
     step_s: float = 12.0  # decision interval (s)
@@ -57,6 +68,7 @@ class EnvConfig:
     compile: bool = False
     reward: RewardConfig = field(default_factory=RewardConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
+    bluesky: BlueSkyConfig = field(default_factory=BlueSkyConfig)
 
     def __post_init__(self):
         positive = ("step_s", "arrival_min_s", "arrival_max_s", "los_nm", "goal_radius_nm")
@@ -80,6 +92,11 @@ class EnvConfig:
             raise ConfigError(f"env.performance = {self.performance!r}: choose one of {sorted(PERFORMANCE_MODELS)}")
         if not isinstance(self.compile, bool):
             raise ConfigError(f"env.compile = {self.compile!r}: must be true or false")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"env.backend = {self.backend!r}: choose one of {BACKENDS}")
+        bdt = self.bluesky.dt_s
+        if not (isinstance(bdt, (int, float)) and 0 < bdt <= self.step_s and abs(self.step_s / bdt - round(self.step_s / bdt)) < 1e-9):
+            raise ConfigError(f"env.bluesky.dt_s = {bdt!r}: must divide env.step_s ({self.step_s} s), e.g. 1 or 12")
         if self.los_mode not in LOS_MODES:
             raise ConfigError(f"env.los_mode = {self.los_mode!r}: choose one of {LOS_MODES}")
         if self.on_los not in ON_LOS:
@@ -101,7 +118,7 @@ class EnvConfig:
     def from_dict(cls, d: dict) -> "EnvConfig":
         """Build from a plain mapping (Hydra's env group or make_env's overrides); unknown keys are errors."""
         d = dict(d)
-        sub = {"reward": RewardConfig, "selection": SelectionConfig}
+        sub = {"reward": RewardConfig, "selection": SelectionConfig, "bluesky": BlueSkyConfig}
         for name, typ in sub.items():
             if name in d and not isinstance(d[name], typ):
                 d[name] = _build(typ, d[name] or {}, f"env.{name}")

@@ -1,0 +1,158 @@
+"""The boundary with the BlueSky simulator (bluesky-simulator 1.1.1): headless, in-process, SI units inside.
+
+BlueSky keeps its state at module level, so there is one simulator per process: `BlueSkySim` objects share it,
+and the one that last called `clear()` owns it (an env whose simulator was taken over gets a clear error
+instead of silently flying someone else's traffic). Parallelism comes from collector worker processes.
+
+Everything is sent as BlueSky stack commands (CRE, ADDWPT, LNAV, SPD, DEL), so the command log of an episode
+is a scenario file that replays it in BlueSky's own interface (see `atc_torchrl.sim.scenario_file`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from atc_torchrl.errors import ConfigError
+
+PERF_MODELS = {"legacy": "LEGACY", "openap": "OPENAP"}  # our name -> BlueSky's PERFBASE implementation
+INSTALL_HINT = 'BlueSky is not installed: pip install -e ".[bluesky]" (bluesky-simulator==1.1.1)'
+KT = 1852.0 / 3600.0  # m/s per knot
+
+
+class BlueSkyError(RuntimeError):
+    """BlueSky refused a command or lost an aircraft."""
+
+
+def default_workdir() -> Path:
+    """BlueSky's work directory (settings, navdata cache): shared by every process of this user."""
+    env = os.environ.get("ATC_BLUESKY_WORKDIR")
+    return Path(env) if env else Path.home() / ".cache" / "atc_torchrl" / "bluesky"
+
+
+_STATE = {"bs": None, "owner": None, "echo": []}
+
+
+def _bluesky(workdir: Path | None = None):
+    """The initialised `bluesky` module of this process (the first call takes ~7 s, ~12 s with a cold cache)."""
+    if _STATE["bs"] is not None:
+        return _STATE["bs"]
+    try:
+        import bluesky as bs
+        import bluesky.stack.simstack as simstack
+    except ImportError as exc:
+        raise ConfigError(f"env.backend = 'bluesky': {INSTALL_HINT} ({exc})") from None
+    workdir = Path(workdir or default_workdir())
+    workdir.mkdir(parents=True, exist_ok=True)
+    # Worker processes start together: one at a time builds the navdata cache, the others then read it.
+    with open(workdir / ".init.lock", "w") as lock, contextlib.redirect_stdout(sys.stderr):
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            bs.init(mode="sim", detached=True, workdir=str(workdir))
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+    # Command replies come back through simstack.echo: capture them so a refused command raises.
+    def echo(text="", flags=0, to_group=b""):
+        _STATE["echo"].append((text, flags))
+
+    simstack.echo = echo
+    _STATE["bs"] = bs
+    return bs
+
+
+class BlueSkySim:
+    """One episode's traffic in BlueSky: create, command, advance, read back, delete. Aircraft by id."""
+
+    def __init__(self, performance: str = "legacy", sub_dt: float = 1.0, cd_zone_nm: float = 3.0, workdir=None):
+        if performance not in PERF_MODELS:
+            raise ConfigError(f"env.performance = {performance!r}: BlueSky offers {sorted(PERF_MODELS)}")
+        self.bs = _bluesky(workdir)
+        self.performance, self.sub_dt, self.cd_zone_nm = performance, float(sub_dt), float(cd_zone_nm)
+        self.log: list[tuple[float, str]] = []  # (episode time s, command): the episode as a scenario
+        self.referee_pairs: set[frozenset] = set()  # distinct pairs BlueSky's own CD saw in LOS
+        self.t = 0.0
+
+    # ----- commands ----------------------------------------------------------------------------------------
+    def setup_commands(self) -> list[str]:
+        """Simulator settings of an episode: performance model, time step, BlueSky's CD with our zone."""
+        return [
+            f"IMPL PERFBASE {PERF_MODELS[self.performance]}",
+            f"DT {self.sub_dt:g}",
+            "CDMETHOD STATEBASED",
+            f"ZONER {self.cd_zone_nm:g}",
+            "RESO OFF",
+        ]
+
+    def run(self, commands: list[str], record: bool = True):
+        """Send stack commands now; a refused one raises BlueSkyError with BlueSky's reply."""
+        bs = self.bs
+        self._check_owner()
+        _STATE["echo"].clear()
+        for c in commands:
+            bs.stack.stack(c)
+        bs.stack.process()
+        errors = [text for text, flags in _STATE["echo"] if flags != bs.BS_OK]
+        if errors:
+            raise BlueSkyError(f"BlueSky refused a command: {errors[0].strip()}")
+        if record:
+            self.log.extend((self.t, c) for c in commands)
+
+    def clear(self):
+        """Start a new episode: take the simulator, delete every aircraft, reset CD's records. No re-init."""
+        bs = self.bs
+        _STATE["owner"] = self
+        if bs.traf.ntraf:
+            bs.traf.delete(np.arange(bs.traf.ntraf))
+        bs.traf.cd.clearconfdb()
+        bs.traf.cd.lospairs_all.clear()
+        bs.traf.cd.confpairs_all.clear()
+        if bs.traf.ntraf:
+            raise BlueSkyError(f"{bs.traf.ntraf} aircraft survived the episode reset")
+        self.log, self.referee_pairs, self.t = [], set(), 0.0
+        self.run(self.setup_commands())
+
+    def _check_owner(self):
+        if _STATE["owner"] is not self:
+            raise BlueSkyError(
+                "another BlueSky environment in this process reset the simulator (BlueSky is one simulator per "
+                "process): use one bluesky env per process, e.g. one per collector worker"
+            )
+
+    def advance(self, seconds: float):
+        """Fly `seconds` of simulated time in BlueSky steps of sub_dt; collect the LOS pairs its CD reports."""
+        bs = self.bs
+        self._check_owner()
+        n = round(seconds / self.sub_dt)
+        cd = bs.traf.cd
+        for _ in range(n):
+            bs.sim.step()
+            if cd.lospairs_all:  # new LOS events since the last look, as frozensets of ids
+                self.referee_pairs.update(frozenset(p) for p in cd.lospairs_all)
+                cd.lospairs_all.clear()
+        self.t += n * self.sub_dt
+
+    def read(self, acids: list[str]) -> dict[str, np.ndarray]:
+        """lat, lon (deg), TAS (kt), CAS (kt), along-track acceleration (kt/s) of the named aircraft."""
+        traf = self.bs.traf
+        idx = np.asarray(traf.id2idx(list(acids)), dtype=np.int64) if acids else np.zeros(0, np.int64)
+        if (idx < 0).any():
+            lost = [a for a, i in zip(acids, idx) if i < 0]
+            raise BlueSkyError(f"aircraft {lost} are no longer in BlueSky")
+        return {
+            "lat": np.asarray(traf.lat)[idx],
+            "lon": np.asarray(traf.lon)[idx],
+            "tas": np.asarray(traf.tas)[idx] / KT,
+            "cas": np.asarray(traf.cas)[idx] / KT,
+            "acc": np.asarray(traf.ax)[idx] / KT,
+        }
+
+    @property
+    def aircraft(self) -> list[str]:
+        return list(self.bs.traf.id)
+
