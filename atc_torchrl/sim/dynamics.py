@@ -50,17 +50,32 @@ class Dynamics:
     cas_init_kt: float = 251.0  # initial speed (authors' code)
     cas_decel_target_kt: float = 156.0  # target CAS of "decelerate" (authors' code)
     cas_accel_target_kt: float = 346.0  # target CAS of "accelerate" (authors' code)
-    # Envelope at FL250. Legacy: does not bind between the two targets (measured), so the targets bound speed.
-    cas_min_kt: float = 156.0
-    cas_max_kt: float = 346.0
+    # Envelope at FL250. Legacy: wider than the two targets (measured), so the targets bound speed.
+    cas_min_kt: float = 154.77
+    cas_max_kt: float = 346.8
     accel_ms2: float = 0.5  # legacy: constant +-0.5 m/s^2 (measured)
     decel_ms2: float = 0.5
+    # ((TAS kt, rate m/s^2), ...), TAS increasing: a speed-dependent rate for both directions, replacing
+    # accel_ms2 / decel_ms2 (BlueSky's OpenAP: max(0.5, (max thrust - drag) / mass)); empty: constant rates.
+    rate_profile: tuple = ()
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name != "name" and not (isinstance(v, (int, float)) and math.isfinite(v)):
+            if f.name not in ("name", "rate_profile") and not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ConfigError(f"dynamics.{f.name} = {v!r}: must be a finite number")
+        prof = self.rate_profile
+        try:
+            pts = [(float(a), float(b)) for a, b in prof]
+        except (TypeError, ValueError):
+            pts = None
+        if pts is None or (pts and not (all(b > 0 and math.isfinite(a + b) for a, b in pts)
+                                        and all(p[0] < q[0] for p, q in zip(pts, pts[1:])))):
+            raise ConfigError(
+                f"dynamics.rate_profile = {prof!r}: must be [[tas_kt, rate_ms2], ...] with increasing TAS and "
+                "positive rates (or [] for constant rates)"
+            )
+        object.__setattr__(self, "rate_profile", tuple(pts))
         for f in ("accel_ms2", "decel_ms2", "cas_min_kt", "altitude_ft"):
             if getattr(self, f) <= 0:
                 raise ConfigError(f"dynamics.{f} = {getattr(self, f)}: must be > 0")
@@ -106,11 +121,19 @@ class Dynamics:
         return self.decel_ms2 / KT
 
 
-# BlueSky 1.1.1's OpenAP model at FL250 (measured, case_studies.md): accelerates at 0.50 m/s^2, decelerates at
-# 0.50-0.55 m/s^2 (0.55 taken here, to be refined by the BlueSky calibration script), CAS 130.2-316.8 kt.
+# Measured in bluesky-simulator 1.1.1, A320 at FL250, by scripts/calibrate_bluesky.py (README "BlueSky"):
+# - legacy: constant 0.5 m/s^2 both ways; envelope 154.77-346.8 kt CAS, so the 156 / 346 kt targets bind.
+# - OpenAP: rate max(0.5, (max thrust - drag) / mass), the same both ways: 0.5 m/s^2 above ~355 kt TAS and
+#   below ~215, up to 0.561 near 275 kt TAS (profile below, at the creation mass; fuel burn raises it
+#   slightly over an episode); envelope 130.24-316.85 kt CAS, so "accelerate" stops at 316.85.
+OPENAP_RATE_PROFILE = (
+    (215.1, 0.5), (225.4, 0.5114), (235.2, 0.5302), (244.9, 0.5437), (255.0, 0.5534), (264.8, 0.559),
+    (274.8, 0.5613), (285.2, 0.5605), (295.2, 0.5571), (304.9, 0.5515), (315.0, 0.5435), (325.0, 0.5338),
+    (334.7, 0.5225), (344.7, 0.5094), (355.0, 0.5002), (365.2, 0.5),
+)
 PERFORMANCE_MODELS = {
-    "legacy": Dynamics(),
-    "openap": Dynamics(name="openap", cas_min_kt=130.2, cas_max_kt=316.8, accel_ms2=0.5, decel_ms2=0.55),
+    "legacy": Dynamics(cas_min_kt=154.77, cas_max_kt=346.8),
+    "openap": Dynamics(name="openap", cas_min_kt=130.24, cas_max_kt=316.85, rate_profile=OPENAP_RATE_PROFILE),
 }
 
 

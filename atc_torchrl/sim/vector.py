@@ -9,18 +9,22 @@ from __future__ import annotations
 
 import torch
 
-from atc_torchrl.sim.dynamics import Dynamics
+from atc_torchrl.sim.dynamics import KT, Dynamics
 
 DECELERATE, HOLD, ACCELERATE = 0, 1, 2
 
 
 class VectorKinematics:
-    def __init__(self, dynamics: Dynamics, step_s: float):
-        self.dt = float(step_s)
+    def __init__(self, dynamics: Dynamics, step_s: float, substep_s: float = 1.0):
+        self.dt, self.substep = float(step_s), float(substep_s)
         self.tas_min, self.tas_max = dynamics.tas_min, dynamics.tas_max
         self.tas_dec = max(dynamics.tas(dynamics.cas_decel_target_kt), self.tas_min)
         self.tas_acc = min(dynamics.tas(dynamics.cas_accel_target_kt), self.tas_max)
         self.accel, self.decel = dynamics.accel_kts, dynamics.decel_kts
+        self.profile = None
+        if dynamics.rate_profile:  # TAS kt -> rate kt/s
+            pts = torch.tensor(dynamics.rate_profile, dtype=torch.float32)
+            self.profile = (pts[:, 0].contiguous(), pts[:, 1] / KT)
 
     def advance(self, s: torch.Tensor, v: torch.Tensor, action: torch.Tensor, active: torch.Tensor):
         """Distance flown (nm), TAS (kt) and acceleration (kt/s) after one step; inactive slots are unchanged.
@@ -28,6 +32,9 @@ class VectorKinematics:
         Hold re-commands the current speed (BlueSky: the current CAS), so the aircraft stops changing speed.
         """
         target = torch.where(action == DECELERATE, self.tas_dec, torch.where(action == ACCELERATE, self.tas_acc, v))
+        if self.profile is not None:
+            s1, v1, acc = self._integrate_profile(s, v, target)
+            return torch.where(active, s1, s), torch.where(active, v1, v), torch.where(active, acc, 0.0)
         dv = target - v
         rate = torch.where(dv > 0, self.accel, self.decel)
         t_reach = (dv.abs() / rate).clamp(max=self.dt)  # time spent changing speed within the step
@@ -40,3 +47,19 @@ class VectorKinematics:
             torch.where(active, v1, v),
             torch.where(active, acc, torch.zeros_like(acc)),
         )
+
+    def _integrate_profile(self, s, v, target):
+        """Speed-dependent rate: BlueSky's own scheme in substeps (speed first, then position at the new
+        speed; the last substep lands on the target), so the two backends integrate the same way."""
+        xp, fp = self.profile
+        h, acc = self.substep, torch.zeros_like(v)
+        for _ in range(round(self.dt / h)):
+            i = torch.searchsorted(xp, v.contiguous()).clamp(1, xp.numel() - 1)
+            w = ((v - xp[i - 1]) / (xp[i] - xp[i - 1])).clamp(0.0, 1.0)
+            rate = fp[i - 1] + w * (fp[i] - fp[i - 1])
+            dv = target - v
+            need = dv.abs() > rate * h
+            acc = torch.where(need, dv.sign() * rate, 0.0)
+            v = torch.where(need, v + acc * h, target)
+            s = s + v * (h / 3600.0)
+        return s, v, acc
