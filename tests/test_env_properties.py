@@ -81,7 +81,7 @@ def test_kinematics_and_slots(seed, action_seed, case, performance, mode, steps)
     env, snaps = _env(case, performance)
     dyn = env.dynamics
     dt = env.cfg.step_s
-    rate_max = max(dyn.accel_kts, dyn.decel_kts)
+    rate_min, rate_max = dyn.rate_range_kts
     env.set_seed(seed)
     td = env.reset()
     for b in range(E):
@@ -101,11 +101,14 @@ def test_kinematics_and_slots(seed, action_seed, case, performance, mode, steps)
         assert (dv[active & (action == HOLD)] == 0).all() and (after["acc"][active & (action == HOLD)] == 0).all()
         assert (dv[active & (action == ACC)] >= 0).all() and (dv[active & (action == DEC)] <= 0).all()
         acc = after["acc"]
-        legal = (acc == 0) | (acc - dyn.accel_kts).abs().lt(1e-4) | (acc + dyn.decel_kts).abs().lt(1e-4)
+        if dyn.rate_profile:  # OpenAP: a speed-dependent rate, the same both ways
+            legal = (acc == 0) | ((acc.abs() >= rate_min - 1e-4) & (acc.abs() <= rate_max + 1e-4))
+        else:
+            legal = (acc == 0) | (acc - dyn.accel_kts).abs().lt(1e-4) | (acc + dyn.decel_kts).abs().lt(1e-4)
         assert legal.all(), acc
         feat = out["agents", "observation"][..., F.OWN_ACCEL]
-        assert (feat.abs() <= max(dyn.accel_kts, dyn.decel_kts) / F.ACCEL_SCALE_KTS + 1e-5).all()
-        assert (feat.abs() <= 1.15).all()  # [-1, 1] for legacy; OpenAP decelerates at 0.55 m/s^2 (1.1)
+        assert (feat.abs() <= rate_max / F.ACCEL_SCALE_KTS + 1e-5).all()
+        assert (feat.abs() <= 1.15).all()  # [-1, 1] for legacy; OpenAP reaches 0.561 m/s^2 (1.12)
         spd = out["agents", "observation"][..., F.OWN_SPEED]
         assert (spd >= -1e-5).all() and (spd <= 1 + 1e-5).all()
         # distance flown: never decreases, within the envelope for active aircraft, frozen otherwise

@@ -21,6 +21,7 @@ from atc_torchrl.envs.observation import encode, qualify
 from atc_torchrl.envs.separation import FAR, closest_approach, separation_reward
 from atc_torchrl.sim.dynamics import make_dynamics
 from atc_torchrl.sim.scenario import arrival_gap_steps, draw_arrivals
+from atc_torchrl.sim.scenario_file import aircraft_ids
 from atc_torchrl.sim.vector import HOLD, VectorKinematics
 
 STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps")
@@ -39,6 +40,7 @@ class ATCEnv(EnvBase):
         self.backend = backend or VectorKinematics(self.dynamics, cfg.step_s)
         self.gap_min, self.gap_max = arrival_gap_steps(cfg.arrival_min_s, cfg.arrival_max_s, cfg.step_s)
         self.num_envs, self.m, self.k = num_envs, cfg.aircraft, cfg.max_intruders
+        self.acids = aircraft_ids(cfg.aircraft)  # slot k's callsign in BlueSky and in exported scenarios
         # Every aircraft flies at >= the envelope's minimum speed, so an episode ends within this many steps.
         longest = float(self.sectors.length.max())
         self.max_steps = self.gap_max * cfg.aircraft + math.ceil(longest * 3600 / self.dynamics.tas_min / cfg.step_s) + 2

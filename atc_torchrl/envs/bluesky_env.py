@@ -22,8 +22,7 @@ from atc_torchrl.envs.atc_env import ATCEnv
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError
 from atc_torchrl.sim.bluesky import BlueSkyError, BlueSkySim
-from atc_torchrl.sim.scenario_file import create_commands, delete_command, speed_command
-from atc_torchrl.sim.vector import ACCELERATE, DECELERATE
+from atc_torchrl.sim.scenario_file import advisories, creation, departures
 
 # Dynamics constants that are commands, not performance: the rest (rates, envelope) is BlueSky's own model.
 COMMANDED = ("altitude_ft", "cas_init_kt", "cas_decel_target_kt", "cas_accel_target_kt")
@@ -47,8 +46,6 @@ class BlueSkyEnv(ATCEnv):
         self.seed_value, self.episode = int(seed), -1
         super().__init__(replace(cfg, compile=False), num_envs=1, seed=seed, device=device)
         self._motion = self._motion_bluesky
-        width = max(3, len(str(cfg.aircraft - 1)))
-        self.acids = [f"AC{k:0{width}d}" for k in range(cfg.aircraft)]
         self.sector = self.sectors.sectors[0]
 
     def _make_specs(self):
@@ -90,29 +87,20 @@ class BlueSkyEnv(ATCEnv):
     def _sync(self, left_now, entering):
         gone = left_now[0].nonzero().squeeze(-1).tolist()
         if gone:
-            self.sim.run([delete_command(self.acids[k]) for k in gone])
+            self.sim.run(departures(self, gone))
         self._create(entering[0])
 
     def _create(self, slots: torch.Tensor):
-        cmds, d = [], self.dynamics
-        for k in slots.nonzero().squeeze(-1).tolist():
-            local = int(self.sectors.route_local[self.state["route"][0, k]])
-            latlon = self.sector.waypoints_latlon[local]
-            cmds += create_commands(self.acids[k], latlon[:, 0], latlon[:, 1], d.altitude_ft, d.cas_init_kt)
+        cmds = creation(self, slots.nonzero().squeeze(-1).tolist())
         if cmds:
             self.sim.run(cmds)
 
     def _motion_bluesky(self, s, v, route, pos, action, activef, los_pairs):
         slots = (activef[0] > 0).nonzero().squeeze(-1)
         ids = [self.acids[k] for k in slots.tolist()]
-        d = self.dynamics
         if ids:
-            cas_now = self.sim.read(ids)["cas"]
-            targets = [
-                d.cas_decel_target_kt if a == DECELERATE else d.cas_accel_target_kt if a == ACCELERATE else c
-                for a, c in zip(action[0, slots].tolist(), cas_now.tolist())
-            ]
-            self.sim.run([speed_command(i, c) for i, c in zip(ids, targets)])
+            cas_now = self.sim.read(ids)["cas"].tolist()
+            self.sim.run(advisories(self, slots.tolist(), action[0, slots].tolist(), cas_now))
         self.sim.advance(self.cfg.step_s)
         s1, v1, acc1, p1 = s.clone(), v.clone(), torch.zeros_like(v), pos.clone()
         if ids:

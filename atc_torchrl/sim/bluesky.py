@@ -14,13 +14,14 @@ import contextlib
 import fcntl
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from atc_torchrl.errors import ConfigError
+from atc_torchrl.sim.scenario_file import PERF_MODELS, setup_commands
 
-PERF_MODELS = {"legacy": "LEGACY", "openap": "OPENAP"}  # our name -> BlueSky's PERFBASE implementation
 INSTALL_HINT = 'BlueSky is not installed: pip install -e ".[bluesky]" (bluesky-simulator==1.1.1)'
 KT = 1852.0 / 3600.0  # m/s per knot
 
@@ -47,6 +48,8 @@ def _bluesky(workdir: Path | None = None):
         import bluesky.stack.simstack as simstack
     except ImportError as exc:
         raise ConfigError(f"env.backend = 'bluesky': {INSTALL_HINT} ({exc})") from None
+    # BlueSky's CD builds numpy matrices every step: silence numpy's PendingDeprecationWarning about them.
+    warnings.filterwarnings("ignore", category=PendingDeprecationWarning, module=r"numpy\.matrixlib")
     workdir = Path(workdir or default_workdir())
     workdir.mkdir(parents=True, exist_ok=True)
     # Worker processes start together: one at a time builds the navdata cache, the others then read it.
@@ -78,17 +81,6 @@ class BlueSkySim:
         self.referee_pairs: set[frozenset] = set()  # distinct pairs BlueSky's own CD saw in LOS
         self.t = 0.0
 
-    # ----- commands ----------------------------------------------------------------------------------------
-    def setup_commands(self) -> list[str]:
-        """Simulator settings of an episode: performance model, time step, BlueSky's CD with our zone."""
-        return [
-            f"IMPL PERFBASE {PERF_MODELS[self.performance]}",
-            f"DT {self.sub_dt:g}",
-            "CDMETHOD STATEBASED",
-            f"ZONER {self.cd_zone_nm:g}",
-            "RESO OFF",
-        ]
-
     def run(self, commands: list[str], record: bool = True):
         """Send stack commands now; a refused one raises BlueSkyError with BlueSky's reply."""
         bs = self.bs
@@ -115,7 +107,7 @@ class BlueSkySim:
         if bs.traf.ntraf:
             raise BlueSkyError(f"{bs.traf.ntraf} aircraft survived the episode reset")
         self.log, self.referee_pairs, self.t = [], set(), 0.0
-        self.run(self.setup_commands())
+        self.run(setup_commands(self.performance, self.sub_dt, self.cd_zone_nm))
 
     def _check_owner(self):
         if _STATE["owner"] is not self:

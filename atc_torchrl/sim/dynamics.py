@@ -41,6 +41,15 @@ def cas_to_tas(cas_kt: float, alt_ft: float) -> float:
     return tas / KT
 
 
+def tas_to_cas(tas_kt: float, alt_ft: float) -> float:
+    """Compressible TAS -> CAS, the inverse of cas_to_tas (BlueSky's vtas2cas)."""
+    p, rho = isa(alt_ft * FT)
+    tas = tas_kt * KT
+    qdyn = p * ((1.0 + rho * tas * tas / (7.0 * p)) ** 3.5 - 1.0)
+    cas = math.sqrt(7.0 * P0 / RHO0 * ((1.0 + qdyn / P0) ** (2.0 / 7.0) - 1.0))
+    return cas / KT
+
+
 @dataclass(frozen=True)
 class Dynamics:
     """Speed model of one aircraft type at one flight level. Rates in m/s^2, speeds in kt CAS."""
@@ -100,6 +109,9 @@ class Dynamics:
     def tas(self, cas_kt: float) -> float:
         return cas_to_tas(cas_kt, self.altitude_ft)
 
+    def cas(self, tas_kt: float) -> float:
+        return tas_to_cas(tas_kt, self.altitude_ft)
+
     @property
     def tas_min(self) -> float:
         return self.tas(max(self.cas_min_kt, self.cas_decel_target_kt))
@@ -119,6 +131,12 @@ class Dynamics:
     @property
     def decel_kts(self) -> float:
         return self.decel_ms2 / KT
+
+    @property
+    def rate_range_kts(self) -> tuple[float, float]:
+        """Smallest and largest speed-change rate (kt/s) the model produces."""
+        rates = [r for _, r in self.rate_profile] or [self.accel_ms2, self.decel_ms2]
+        return min(rates) / KT, max(rates) / KT
 
 
 # Measured in bluesky-simulator 1.1.1, A320 at FL250, by scripts/calibrate_bluesky.py (README "BlueSky"):

@@ -12,6 +12,20 @@ from pathlib import Path
 from atc_torchrl.airspace.geo import initial_bearing_deg
 
 
+PERF_MODELS = {"legacy": "LEGACY", "openap": "OPENAP"}  # our name -> BlueSky's PERFBASE implementation
+
+
+def setup_commands(performance: str, dt_s: float, cd_zone_nm: float) -> list[str]:
+    """Simulator settings of an episode: performance model, time step, BlueSky's CD with our zone, no CR."""
+    return [
+        f"IMPL PERFBASE {PERF_MODELS[performance]}",
+        f"DT {dt_s:g}",
+        "CDMETHOD STATEBASED",
+        f"ZONER {cd_zone_nm:g}",
+        "RESO OFF",
+    ]
+
+
 def create_commands(acid: str, lat, lon, alt_ft: float, cas_kt: float) -> list[str]:
     """CRE at the route start heading for its second point, the rest as waypoints, flown by LNAV at FL."""
     hdg = float(initial_bearing_deg(lat[0], lon[0], lat[1], lon[1]))
@@ -48,3 +62,32 @@ def write_scn(path, log: list[tuple[float, str]], header: str = "") -> Path:
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, path)
     return path
+
+
+# ----- an environment's events as commands (both backends; env is an ATCEnv with num_envs = 1) -----------
+def creation(env, slots) -> list[str]:
+    """The entering aircraft of these slots, at their route starts at the initial speed."""
+    cmds, d = [], env.dynamics
+    sector = env.sectors.sectors[int(env.state["sector"][0])]
+    for k in slots:
+        latlon = sector.waypoints_latlon[int(env.sectors.route_local[env.state["route"][0, k]])]
+        cmds += create_commands(env.acids[k], latlon[:, 0], latlon[:, 1], d.altitude_ft, d.cas_init_kt)
+    return cmds
+
+
+def advisories(env, slots, actions, cas_now) -> list[str]:
+    """One SPD per active aircraft: decelerate / accelerate command their targets, hold its current CAS."""
+    from atc_torchrl.sim.vector import ACCELERATE, DECELERATE
+
+    d = env.dynamics
+    target = {DECELERATE: d.cas_decel_target_kt, ACCELERATE: d.cas_accel_target_kt}
+    return [speed_command(env.acids[k], target.get(a, c)) for k, a, c in zip(slots, actions, cas_now)]
+
+
+def departures(env, slots) -> list[str]:
+    return [delete_command(env.acids[k]) for k in slots]
+
+
+def aircraft_ids(aircraft: int) -> list[str]:
+    width = max(3, len(str(aircraft - 1)))
+    return [f"AC{k:0{width}d}" for k in range(aircraft)]

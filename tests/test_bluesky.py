@@ -1,0 +1,200 @@
+"""The BlueSky backend (env.backend = bluesky) and the fast backend checked against it.
+
+Parity: the same sector, arrivals and action sequence flown by both backends, for each case and both
+performance models, over whole 30-aircraft episodes. Stated tolerances: positions within 0.1 nm and speeds
+within 0.2 kt at every decision step (measured: 0.031 nm and 0.072 kt; the goal was under 1 nm), identical
+LOS pairs, and BlueSky's own conflict detection (3 nm zone) seeing the same LOS pairs.
+
+CI installs BlueSky and sets ATC_REQUIRE_BLUESKY=1, so a missing BlueSky fails there instead of skipping.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+try:
+    import bluesky  # noqa: F401
+except ImportError:
+    if os.environ.get("ATC_REQUIRE_BLUESKY") == "1":
+        raise
+    pytest.skip('BlueSky not installed (pip install -e ".[bluesky]")', allow_module_level=True)
+
+from torchrl.envs.utils import check_env_specs
+
+from atc_torchrl import make_env
+from atc_torchrl.envs.separation import FAR, closest_approach
+from atc_torchrl.errors import ConfigError
+from atc_torchrl.sim import bluesky as bsmod
+from atc_torchrl.sim.bluesky import BlueSkyError
+
+POS_TOL_NM, SPEED_TOL_KT = 0.1, 0.2
+
+
+def actions(env, generator):
+    """Random advisories, 70% hold: speed changes in every direction, as a learning policy makes them."""
+    m = env.m
+    a = torch.randint(0, 3, (1, m), generator=generator)
+    a = torch.where(torch.rand(1, m, generator=generator) < 0.7, torch.ones_like(a), a)
+    return TensorDict({"agents": TensorDict({"action": a}, [1, m])}, [1])
+
+
+def fly_both(case, performance, aircraft=30, seed=3):
+    """Step both backends with the same advisories until both episodes end; the largest differences."""
+    kw = dict(aircraft=aircraft, seed=seed, on_los="continue", performance=performance)
+    envs = make_env(case, backend="vector", **kw), make_env(case, backend="bluesky", **kw)
+    outs = [env.reset() for env in envs]
+    g = torch.Generator().manual_seed(seed)
+    pos_err = speed_err = 0.0
+    m = envs[0].m
+    closest = torch.full((m, m), FAR)  # each pair's closest approach over the episode, fast backend
+    while not all(bool(o["done"]) for o in outs):
+        act = actions(envs[0], g)
+        p0, a0 = envs[0].state["pos"].clone(), envs[0].active.float()
+        outs = [o if bool(o["done"]) else env.step(act.clone())["next"] for env, o in zip(envs, outs)]
+        vec, blue = (env.state for env in envs)
+        closest = torch.minimum(closest, closest_approach(p0, vec["pos"], a0)[0])
+        both = envs[0].active & envs[1].active
+        # An aircraft may reach its goal (5 nm from the route end) one step earlier in one backend, when the
+        # two positions straddle that circle; nothing else may differ.
+        odd = envs[0].active ^ envs[1].active
+        if odd.any():
+            st = vec if bool((envs[0].active & odd).any()) else blue
+            to_goal = envs[0].sectors.length[st["route"]] - envs[0].cfg.goal_radius_nm - st["s"]
+            assert float(to_goal[odd].abs().max()) < POS_TOL_NM + 1e-3, "an aircraft entered or left in one backend only"
+        if both.any():
+            pos_err = max(pos_err, float((vec["pos"] - blue["pos"]).norm(dim=-1)[both].max()))
+            speed_err = max(speed_err, float((vec["v"] - blue["v"]).abs()[both].max()))
+    return envs, outs, pos_err, speed_err, closest
+
+
+@pytest.mark.parametrize("performance", ["legacy", "openap"])
+@pytest.mark.parametrize("case", ["A", "B", "C"])
+def test_parity_whole_episode(case, performance):
+    (vec, blue), (out_v, out_b), pos_err, speed_err, closest = fly_both(case, performance)
+    # A pair whose closest approach lies within the position tolerance of the minimum may be a LOS in one
+    # backend only; every other pair must agree.
+    los = vec.cfg.los_nm
+    borderline = ((closest - los).abs() < POS_TOL_NM).triu(1)
+    differ = vec.state["los_pairs"][0] != blue.state["los_pairs"][0]
+    n_los, n_ref = int(out_b["stats", "los_pairs"]), int(out_b["stats", "bluesky_los_pairs"])
+    print(f"case {case} {performance}: max position error {pos_err:.4f} nm, max speed error {speed_err:.4f} kt, "
+          f"LOS pairs {int(out_v['stats', 'los_pairs'])} fast / {n_los} bluesky backend / {n_ref} BlueSky CD, "
+          f"{int(borderline.sum())} borderline")
+    assert pos_err < POS_TOL_NM
+    assert speed_err < SPEED_TOL_KT
+    assert int(out_v["stats", "los_pairs"]) > 0  # the random advisories do make losses of separation to compare
+    assert not (differ & ~borderline).any()
+    assert abs(int(out_v["stats", "steps"]) - int(out_b["stats", "steps"])) <= 1
+    # BlueSky's own conflict detection (1 s checks, 3 nm zone) referees the same pairs
+    assert abs(n_ref - n_los) <= int(borderline.sum())
+    assert blue.sim.bs.traf.ntraf == 0  # every aircraft left: deleted in BlueSky too
+
+
+def test_specs_and_reset_without_leaks():
+    env = make_env("C", backend="bluesky", aircraft=8, seed=5)
+    check_env_specs(env)
+    td = env.reset()
+    for _ in range(40):
+        td = env.step(actions(env, torch.Generator().manual_seed(1)))["next"]
+    assert env.sim.bs.traf.ntraf == int(env.active.sum()) > 0
+    sim_before = env.sim.bs.sim
+    env.reset()  # a new episode: BlueSky keeps running (no re-init), only the traffic is replaced
+    assert env.sim.bs.sim is sim_before
+    assert env.episode >= 1
+    entered = [env.acids[k] for k in env.state["entered"][0].nonzero().squeeze(-1).tolist()]
+    assert sorted(env.sim.aircraft) == sorted(entered)
+    assert env.sim.referee_pairs == set() and env.sim.t == 0.0
+
+
+def test_bad_input_errors():
+    with pytest.raises(ConfigError, match="one episode per process"):
+        make_env("A", backend="bluesky", num_envs=2)
+    with pytest.raises(ConfigError, match="BlueSky's legacy model"):
+        make_env("A", backend="bluesky", dynamics={"accel_ms2": 0.3})
+    with pytest.raises(ConfigError, match="backend"):
+        make_env("A", backend="xplane")
+    with pytest.raises(ConfigError, match="dt_s"):
+        make_env("A", backend="bluesky", bluesky={"dt_s": 5.0})
+
+
+def test_not_installed_names_the_extra(monkeypatch):
+    monkeypatch.setitem(bsmod._STATE, "bs", None)
+    monkeypatch.setitem(sys.modules, "bluesky", None)  # import bluesky now raises ImportError
+    with pytest.raises(ConfigError, match=r'pip install -e "\.\[bluesky\]"'):
+        make_env("A", backend="bluesky")
+
+
+def test_failure_names_episode_and_seed():
+    env = make_env("B", backend="bluesky", aircraft=6, seed=11)
+    td = env.reset()
+    env.sim.bs.traf.delete(0)  # BlueSky loses an aircraft behind the env's back
+    with pytest.raises(BlueSkyError, match=r"episode 0 \(env seed 11, case B.*no longer in BlueSky"):
+        env.step(actions(env, torch.Generator()))
+    del td
+
+
+def test_one_simulator_per_process():
+    first = make_env("A", backend="bluesky", aircraft=4, seed=1)
+    first.reset()
+    second = make_env("A", backend="bluesky", aircraft=4, seed=2)
+    second.reset()  # takes BlueSky over
+    with pytest.raises(BlueSkyError, match="one simulator per"):
+        first.step(actions(first, torch.Generator()))
+
+
+class RandomAdvisories:
+    """A seeded random policy (70% hold), as a torchrl-style callable on the env's TensorDict."""
+
+    def __init__(self, seed):
+        self.g = torch.Generator().manual_seed(seed)
+
+    def __call__(self, td):
+        m = td["agents", "mask"].shape[-1]
+        a = torch.randint(0, 3, (1, m), generator=self.g)
+        td.set(("agents", "action"), torch.where(torch.rand(1, m, generator=self.g) < 0.7, torch.ones_like(a), a))
+        return td
+
+
+def replay(path, seconds):
+    """Load a .scn with BlueSky's own IC command and fly it; the simulator afterwards."""
+    sim = bsmod.BlueSkySim("legacy")
+    sim.clear()
+    sim.run([f"IC {path}"], record=False)
+    sim.advance(seconds)
+    return sim
+
+
+def test_exported_scenario_replays_in_bluesky(tmp_path):
+    from atc_torchrl.evaluation.scenario_export import export_episode
+
+    kw = dict(aircraft=10, seed=4, on_los="continue")
+    path, stats = export_episode(make_env("B", **kw), RandomAdvisories(0), tmp_path / "fast.scn", "fast backend")
+    text = open(path).read()
+    assert text.count(" CRE AC") == 0 and text.count(">CRE AC") == 10 and text.count(">DEL AC") == 10
+    assert ">IMPL PERFBASE LEGACY" in text and ">ZONER 3" in text
+    times = [line.split(">")[0] for line in text.splitlines() if not line.startswith("#")]
+    assert times == sorted(times) and times[0] == "00:00:00.00"
+    assert stats["los_pairs"] > 0
+    # BlueSky replays the fast backend's episode: every aircraft flies its route and is deleted, and its
+    # conflict detection sees the LOS pairs the fast backend counted.
+    sim = replay(path, (stats["steps"] + 1) * 12.0)
+    assert sim.bs.traf.ntraf == 0
+    assert len(sim.referee_pairs) == stats["los_pairs"]
+    # The BlueSky backend's own log of the same episode holds the same commands (hold CAS up to rounding).
+    path_b, stats_b = export_episode(make_env("B", backend="bluesky", **kw), RandomAdvisories(0),
+                                     tmp_path / "blue.scn")
+    fast = [line for line in text.splitlines() if not line.startswith("#")]
+    blue = [line for line in open(path_b).read().splitlines() if not line.startswith("#")]
+    assert len(fast) == len(blue)
+    for f, b in zip(fast, blue):
+        if ">SPD" in f:
+            assert f.rsplit(" ", 1)[0] == b.rsplit(" ", 1)[0]
+            assert abs(float(f.rsplit(" ", 1)[1]) - float(b.rsplit(" ", 1)[1])) < 0.1
+        else:
+            assert f == b
+    assert stats_b["los_pairs"] == stats["los_pairs"] and stats_b["score"] == stats["score"]
