@@ -23,7 +23,7 @@ def main(cfg: DictConfig) -> float:
 
     from atc_torchrl.training.loop import train
 
-    from atc_torchrl.errors import ConfigError
+    from atc_torchrl.errors import ConfigError, WorkerFailure
 
     setup_logging()
     run_dir = HydraConfig.get().runtime.output_dir
@@ -32,6 +32,9 @@ def main(cfg: DictConfig) -> float:
     except ConfigError as exc:  # bad input: one clear line, no traceback
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except WorkerFailure as exc:  # a simulator failed in a worker: its message names the episode and seed
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(1)
     result = emit_result(result, run_dir)  # NaN -> null
     # The sweep objective (optuna): the final rolling score; 0 when no episode finished within the budget.
     return result["score_rolling"] if result["score_rolling"] is not None else 0.0

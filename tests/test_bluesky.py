@@ -198,3 +198,46 @@ def test_exported_scenario_replays_in_bluesky(tmp_path):
         else:
             assert f == b
     assert stats_b["los_pairs"] == stats["los_pairs"] and stats_b["score"] == stats["score"]
+
+
+def test_referee_agrees_when_aircraft_are_removed_on_los():
+    """on_los=remove deletes an aircraft at the end of the step it lost separation in: BlueSky's CD must
+    still see that step's final positions (it runs before each move), so its count matches the project's."""
+    from atc_torchrl.evaluation.rollout import play
+    from atc_torchrl.models import RandomPolicy
+
+    r = play(make_env("C", backend="bluesky", aircraft=30, seed=7), RandomPolicy(seed=1), episodes=2, progress=False)
+    assert sum(r["los_pairs"]) >= 10
+    assert r["bluesky_los_pairs"] == r["los_pairs"] and r["bluesky_los_aircraft"] == r["los_aircraft"]
+
+
+def sabotaged_env():
+    """A worker's env in which BlueSky loses an aircraft at step 5 (module level: spawned workers import it)."""
+    env = make_env("B", backend="bluesky", aircraft=6, seed=11)
+    sync = env._sync
+
+    def lose_one(left_now, entering):
+        sync(left_now, entering)
+        if int(env.state["t"][0]) == 5:
+            env.sim.bs.traf.delete(0)
+
+    env._sync = lose_one
+    return env
+
+
+def test_worker_failure_is_one_clear_error(tmp_path, monkeypatch):
+    from torchrl.collectors import MultiSyncCollector
+
+    from atc_torchrl.errors import WorkerFailure
+    from atc_torchrl.evaluation.rollout import ConstantPolicy
+    from atc_torchrl.training.loop import _batches
+
+    failure = tmp_path / "worker_failure.txt"
+    monkeypatch.setenv(WorkerFailure.FILE_VAR, str(failure))
+    collector = MultiSyncCollector([sabotaged_env], ConstantPolicy(1), frames_per_batch=20, total_frames=-1)
+    try:
+        with pytest.raises(WorkerFailure, match=r"episode 0 \(env seed 11, case B.*no longer in BlueSky"):
+            for _ in _batches(collector, failure):
+                pass
+    finally:
+        collector.shutdown()

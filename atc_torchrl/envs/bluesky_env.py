@@ -20,7 +20,7 @@ from torchrl.data import Unbounded
 from atc_torchrl.airspace.geo import aeqd_forward
 from atc_torchrl.envs.atc_env import ATCEnv
 from atc_torchrl.envs.config import EnvConfig
-from atc_torchrl.errors import ConfigError
+from atc_torchrl.errors import ConfigError, report_failure
 from atc_torchrl.sim.bluesky import BlueSkyError, BlueSkySim
 from atc_torchrl.sim.scenario_file import advisories, creation, departures
 
@@ -57,10 +57,10 @@ class BlueSkyEnv(ATCEnv):
     # ----- failures name the episode ---------------------------------------------------------------------
     def _failure(self, exc: Exception) -> BlueSkyError:
         t = int(self.state["t"][0])
-        return BlueSkyError(
-            f"BlueSky backend failed in episode {self.episode} (env seed {self.seed_value}, case "
-            f"{self.cfg.case}, sector {self.sector.name}, step {t}): {type(exc).__name__}: {exc}"
-        )
+        msg = (f"BlueSky backend failed in episode {self.episode} (env seed {self.seed_value}, case "
+               f"{self.cfg.case}, sector {self.sector.name}, step {t}): {type(exc).__name__}: {exc}")
+        report_failure(msg)  # in a collector worker: the learner reads it and raises it (no hang, no guessing)
+        return BlueSkyError(msg)
 
     def _step(self, tensordict):
         try:

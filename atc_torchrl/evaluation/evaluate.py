@@ -4,6 +4,7 @@
     python -m atc_torchrl.evaluate checkpoint=PATH case=C aircraft=50 episodes=200 greedy=false
     python -m atc_torchrl.evaluate policy=hold case=B            # the scripted floors need no checkpoint
     python -m atc_torchrl.evaluate checkpoint=PATH env.los_mode=instant_relevant env.compile=false
+    python -m atc_torchrl.evaluate checkpoint=PATH backend=bluesky episodes=20 export_scn=episode.scn
 
 Arguments are key=value (a leading "+" is accepted, as in Hydra's `+case=C`):
   checkpoint  a .pt file written by train.py (its config gives the network and the environment)
@@ -13,7 +14,9 @@ Arguments are key=value (a leading "+" is accepted, as in Hydra's `+case=C`):
   episodes    finished episodes to evaluate (default 200)
   greedy      true: argmax of the logits (default); false: actions sampled from the policy
   num_envs    episodes run side by side in one batched environment (default 50, at most `episodes`)
-  backend     dynamics backend (default vector)
+  backend     vector | bluesky (default: the checkpoint's, else vector): BlueSky flies the episodes (one at a time, num_envs = 1) and its own
+              conflict detection (3 nm zone) referees them beside the project's LOS count
+  export_scn  PATH: also play one more episode and write it as a BlueSky scenario (.scn) for BlueSky's IC
   seed        the run seed (default: the checkpoint's); episodes come from derive_seed(seed, "eval"),
               a stream training never uses
   out         result directory (default <run dir>/eval/<case>_<aircraft>[_sampled]/, or
@@ -46,11 +49,11 @@ log = logging.getLogger("atc_torchrl")
 
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPTED = ("random", "hold")
-RAW = {"checkpoint", "out", "case", "backend", "policy", "device"}  # taken as strings, never YAML-parsed
+RAW = {"checkpoint", "out", "case", "backend", "policy", "device", "export_scn"}  # taken as strings, never YAML-parsed
 DEFAULTS = {
     "checkpoint": None, "policy": None, "case": None, "aircraft": None, "episodes": 200, "greedy": True,
-    "num_envs": 50, "backend": "vector", "seed": None, "out": None, "threads": None, "device": "cpu",
-    "progress": True,
+    "num_envs": 50, "backend": None, "seed": None, "out": None, "threads": None, "device": "cpu",
+    "progress": True, "export_scn": None,
 }
 ACTOR_PREFIX = "actor_network_params."  # ClipPPOLoss's state dict: the actor's weights under this prefix
 
@@ -178,7 +181,7 @@ def default_out(opts: dict, case: str, aircraft: int) -> Path:
 
 
 # ----- the evaluation ----------------------------------------------------------------------------------------
-def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int, backend="vector",
+def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int, backend=None,
                     device="cpu", progress: bool = True) -> tuple[dict, dict]:
     """Play `episodes` fresh episodes (env seed derive_seed(seed, "eval")) -> (summary, raw play() result).
 
@@ -188,10 +191,11 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     from atc_torchrl.training.loop import resolve_env_cfg
     from atc_torchrl.utils.seeding import derive_seed
 
-    num_envs = min(num_envs, episodes)
-    cfg = resolve_env_cfg(env_cfg, num_envs)
+    backend = backend or env_cfg.get("backend", "vector")
+    num_envs = 1 if backend == "bluesky" else min(num_envs, episodes)  # BlueSky: one episode per process
+    cfg = resolve_env_cfg({**env_cfg, "backend": backend}, num_envs)
     env_seed = derive_seed(seed, "eval")
-    env = make_env(cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), backend=backend,
+    env = make_env(cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"),
                    seed=env_seed, device=device, **cfg)
     raw = play(env, policy, episodes, progress=progress, desc="eval")
     summary = summarize(raw)
@@ -210,7 +214,13 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
         eval_seed=env_seed,
         num_envs=num_envs,
         compile=bool(cfg.get("compile", False)),
+        backend=backend,
     )
+    if "bluesky_los_pairs" in raw:  # BlueSky's own conflict detection, 1 s checks with a los_nm zone
+        summary.update(
+            bluesky_cd_los_pairs_per_episode=round(sum(raw["bluesky_los_pairs"]) / n, 4),
+            bluesky_cd_los_aircraft_per_episode=round(sum(raw["bluesky_los_aircraft"]) / n, 4),
+        )
     return summary, raw
 
 
@@ -259,18 +269,37 @@ def evaluate(argv: list[str]) -> dict:
     write_episodes(out / "episodes.csv", raw, summary["episodes"])
     result = {**what, "case": env_cfg["case"], "aircraft": env_cfg["aircraft"], "greedy": greedy,
               "seed": seed, **summary, "out": str(out)}
+    if opts["export_scn"]:
+        result["scenario"] = export_scenario(policy, env_cfg, opts, seed, what)
     print_table(result)
     return emit_result(result, out)
 
 
-def write_episodes(path: Path, raw: dict, n: int):
-    from atc_torchrl.envs import STAT_KEYS
+def export_scenario(policy, env_cfg: dict, opts: dict, seed: int, what: dict) -> dict:
+    """One more episode (its own seed stream) written as a BlueSky scenario -> path and its statistics."""
+    from atc_torchrl import make_env
+    from atc_torchrl.evaluation.scenario_export import export_episode
+    from atc_torchrl.training.loop import resolve_env_cfg
+    from atc_torchrl.utils.seeding import derive_seed
 
+    cfg = resolve_env_cfg({**env_cfg, "backend": opts["backend"] or env_cfg.get("backend", "vector")}, 1)
+    env_seed = derive_seed(seed, "eval/scenario")
+    env = make_env(cfg.pop("case"), aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"), seed=env_seed,
+                   device=opts["device"], **cfg)
+    desc = (f"policy {what['checkpoint'] or what['policy']}, case {env_cfg['case']}, {env_cfg['aircraft']} "
+            f"aircraft, {env.cfg.backend} backend, {env.cfg.performance} performance, env seed {env_seed}")
+    path, stats = export_episode(env, policy, opts["export_scn"], desc)
+    log.info("scenario written to %s (score %d, %d LOS pairs)", path, stats["score"], stats["los_pairs"])
+    return {"path": path, "env_seed": env_seed, **stats}
+
+
+def write_episodes(path: Path, raw: dict, n: int):
+    keys = [k for k in raw if isinstance(raw[k], list) and len(raw[k]) == n and k != "actions"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["episode", *STAT_KEYS])
+        w.writerow(["episode", *keys])
         for i in range(n):
-            w.writerow([i, *(raw[k][i] for k in STAT_KEYS)])
+            w.writerow([i, *(raw[k][i] for k in keys)])
 
 
 def print_table(r: dict):
@@ -278,10 +307,14 @@ def print_table(r: dict):
     rows = [
         ("policy", r["checkpoint"] or r["policy"]),
         ("setting", f"case {r['case']}, {r['aircraft']} aircraft, {r['episodes']} episodes, "
-                    f"{ {True: 'greedy', False: 'sampled', None: 'scripted'}[r['greedy']] }, seed {r['seed']}"),
+                    f"{ {True: 'greedy', False: 'sampled', None: 'scripted'}[r['greedy']] }, seed {r['seed']}, "
+                    f"{r['backend']} backend"),
         ("score", f"mean {r['score_mean']:.3f}  std {r['score_std']:.3f}  median {r['score_median']:g}"
                   f"  ({100 * r['score_fraction']:.1f}% of aircraft reach the goal without LOS)"),
         ("LOS / episode", f"aircraft {r['los_aircraft_per_episode']:.3f}  pairs {r['los_pairs_per_episode']:.3f}"),
+        *([("BlueSky CD", f"LOS aircraft {r['bluesky_cd_los_aircraft_per_episode']:.3f}  pairs "
+                          f"{r['bluesky_cd_los_pairs_per_episode']:.3f} per episode (its own detection, "
+                          "1 s checks, 3 nm zone)")] if "bluesky_cd_los_pairs_per_episode" in r else []),
         ("actions", f"decelerate {100 * af['decelerate']:.1f}%  hold {100 * af['hold']:.1f}%  "
                     f"accelerate {100 * af['accelerate']:.1f}%"),
         ("speed changes", f"{r['speed_changes_per_aircraft']:.3f} per aircraft, "

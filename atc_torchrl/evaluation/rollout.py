@@ -9,7 +9,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm import tqdm
 
-from atc_torchrl.envs import STAT_KEYS
 
 
 class ConstantPolicy(TensorDictModuleBase):
@@ -36,7 +35,8 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     # would favour short episodes in the last round.
     quota = -(-episodes // env.batch_size[0])
     taken = torch.zeros(env.batch_size[0], dtype=torch.long)
-    done_stats = {k: [] for k in STAT_KEYS}
+    keys = list(td.get("stats").keys())  # STAT_KEYS, and the BlueSky backend's referee counts
+    done_stats = {k: [] for k in keys}
     actions = torch.zeros(3, dtype=torch.long)
     agent_steps, t0 = 0, time.perf_counter()
     bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0)
@@ -51,7 +51,7 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
         taken += done
         if done.any():
             stats = out.get(("next", "stats"))[done]
-            for k in STAT_KEYS:
+            for k in keys:
                 done_stats[k] += stats.get(k).tolist()
             bar.update(int(done.sum()))
     bar.close()

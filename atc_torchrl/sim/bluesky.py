@@ -124,10 +124,20 @@ class BlueSkySim:
         cd = bs.traf.cd
         for _ in range(n):
             bs.sim.step()
-            if cd.lospairs_all:  # new LOS events since the last look, as frozensets of ids
-                self.referee_pairs.update(frozenset(p) for p in cd.lospairs_all)
-                cd.lospairs_all.clear()
+            self._collect_los()
+        # BlueSky runs its CD before moving the aircraft, so its checks in this interval saw the positions at
+        # 0 .. n-1 steps: check the final one too (an env may delete an aircraft now; a pair still in LOS at
+        # the next step is not counted twice: CD counts a pair when it enters LOS).
+        if bs.traf.ntraf > 1:
+            cd.update(bs.traf, bs.traf)
+            self._collect_los()
         self.t += n * self.sub_dt
+
+    def _collect_los(self):
+        cd = self.bs.traf.cd
+        if cd.lospairs_all:  # new LOS events since the last look, as frozensets of ids
+            self.referee_pairs.update(frozenset(p) for p in cd.lospairs_all)
+            cd.lospairs_all.clear()
 
     def read(self, acids: list[str]) -> dict[str, np.ndarray]:
         """lat, lon (deg), TAS (kt), CAS (kt), along-track acceleration (kt/s) of the named aircraft."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from atc_torchrl.errors import ConfigError
+from atc_torchrl.errors import ConfigError, WorkerFailure
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.training.checkpoint import load_checkpoint, load_model_weights, save_checkpoint
 from atc_torchrl.training.collect import make_collector
@@ -61,6 +62,13 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         raise ConfigError(f"collector.workers = {workers}: must be >= 0 (0 = collect in this process)")
     epw = c.collector.envs_per_worker or max(1, math.ceil(c.collector.parallel_episodes / max(workers, 1)))
     env_cfg = resolve_env_cfg(cfg["env"], epw)
+    bluesky = env_cfg.get("backend", "vector") == "bluesky"
+    if bluesky and epw != 1:
+        raise ConfigError(
+            f"env.backend=bluesky flies one episode per process, but collector.workers={workers} with "
+            f"collector.parallel_episodes={c.collector.parallel_episodes} puts {epw} in each: set "
+            f"collector.workers={c.collector.parallel_episodes} (or collector.parallel_episodes=1 with workers=0)"
+        )
     actor, critic, loss, optim = build(cfg)
     body = actor.module[0]
     tracker = EpisodeTracker(int(env_cfg["aircraft"]), int(c.convergence.window))
@@ -81,7 +89,13 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         log.info("initialised the network from %s", c.init_from)
 
     steps = int(c.collector.steps)
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    failure_file = run_dir / "worker_failure.txt"
+    failure_file.unlink(missing_ok=True)
+    os.environ[WorkerFailure.FILE_VAR] = str(failure_file)  # spawned workers inherit it
     collector, env = make_collector(env_cfg, actor, workers, epw, steps, c.seed)
+    if bluesky:
+        env = None  # BlueSky's traffic is not tensors: resumed runs start fresh episodes, like worker processes
     if resume is not None:
         torch.set_rng_state(resume["rng"]["torch"])  # after building: construction may draw random numbers
         if env is not None and "env" in resume:
@@ -90,7 +104,6 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         else:
             log.info("worker processes start fresh episodes on resume (their simulator state is not saved)")
 
-    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     loggers = make_loggers(cfg["logger"], run_dir, run_dir.name)
     loggers.log_hparams(cfg)
@@ -102,7 +115,7 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
     t_start = time.perf_counter() - counters["wall_s"]
     t_iter = time.perf_counter()
     try:
-        for batch in collector:
+        for batch in _batches(collector, failure_file):
             t_collected = time.perf_counter()
             batch = batch.reshape(-1, batch.shape[-1])  # [W * E, T]
             new = tracker.add(batch)
@@ -178,6 +191,21 @@ def train(cfg: dict, run_dir: str | Path) -> dict:
         "run_dir": str(run_dir),
         "checkpoint": str(run_dir / "checkpoints" / "last.pt"),
     }
+
+
+def _batches(collector, failure_file: Path):
+    """The collector's batches; a worker that died is raised as its own message (episode, seed, cause)."""
+    it = iter(collector)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except RuntimeError as exc:
+            if failure_file.is_file():
+                raise WorkerFailure(f"collection failed: {failure_file.read_text().strip()}") from exc
+            raise
+        yield batch
 
 
 def _isnan(v) -> bool:

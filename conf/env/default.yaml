@@ -1,4 +1,5 @@
 # The environment (atc_torchrl/envs/config.py documents every field).
+backend: vector         # vector (fast, batched) or bluesky (BlueSky flies it; one episode per worker process)
 case: A                 # A, B, C, D, or a path to a sector YAML file; `+case=X` sets it too
 aircraft: 30
 step_s: 12.0
@@ -14,3 +15,4 @@ dynamics: {}            # overrides of the performance model's constants, e.g. {
 compile: auto           # torch.compile the simulator's hot path: auto = when a process runs >= 16 episodes
 reward: {alpha: 0.1, delta: 0.05, psi: 0.001, radius_nm: 10.0}
 selection: {radius_nm: 10.0, same_route_max: null, range_nm: null}
+bluesky: {dt_s: 1.0, workdir: null}   # BlueSky backend: its integration step (s), its work directory
