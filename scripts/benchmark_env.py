@@ -30,8 +30,20 @@ def measure(num_envs: int, compile: bool, case: str, aircraft: int, backend: str
     warm = time.perf_counter() - t0
     episodes = episodes or num_envs
     r = play(env, policy, episodes=episodes, progress=False)
+    reset_ms = None
+    if backend == "bluesky":  # a new episode mid-run: delete the traffic, draw and create the next (no re-init)
+        times = []
+        for _ in range(3):
+            td = env.reset()
+            for _ in range(60):
+                td = env.step(policy(td))["next"]
+            t1 = time.perf_counter()
+            env.reset()
+            times.append(time.perf_counter() - t1)
+        reset_ms = round(1000 * sum(times) / len(times), 1)
     return {
         "backend": backend,
+        "reset_ms": reset_ms,
         "num_envs": num_envs,
         "compile": compile,
         "agent_steps_per_s": round(r["agent_steps"] / r["wall_s"]),
@@ -70,6 +82,8 @@ def main():
             "%-7s E=%5d compile=%-5s %10d agent-steps/s %8.2f episodes/s (%d agent-steps in %.1f s)",
             backend, e, c, row["agent_steps_per_s"], row["episodes_per_s"], row["agent_steps"], row["wall_s"],
         )
+        if row["reset_ms"] is not None:
+            log.info("bluesky episode reset (mid-episode, 60 steps in): %.1f ms", row["reset_ms"])
     result = {"case": a.case, "aircraft": a.aircraft, "threads": a.threads, "results": rows}
     blue = [r for r in rows if r["backend"] == "bluesky"]
     vec = [r for r in rows if r["backend"] == "vector"]
