@@ -134,3 +134,12 @@ def test_corrupt_checkpoint_exit_code(tmp_path):
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().splitlines()[-1].startswith("error: checkpoint") and "corrupt" in p.stderr
     assert "Traceback" not in p.stderr and p.stdout == ""
+
+
+def test_checkpoint_in_worker_processes(checkpoint, tmp_path, capsys):
+    """workers=2: the episodes are shared by two spawned processes (the way BlueSky evaluations scale)."""
+    rc, r, _ = _run([f"checkpoint={checkpoint}", "episodes=5", "workers=2", "greedy=false", *SHORT,
+                     f"out={tmp_path / 'w'}", "progress=false"], capsys)
+    assert rc == 0 and r["episodes"] == 5 and r["workers"] == 2
+    assert sum(r["action_counts"].values()) == r["agent_steps"] > 0
+    assert len((tmp_path / "w" / "episodes.csv").read_text().splitlines()) == 1 + 5

@@ -16,6 +16,8 @@ Arguments are key=value (a leading "+" is accepted, as in Hydra's `+case=C`):
   num_envs    episodes run side by side in one batched environment (default 50, at most `episodes`)
   backend     vector | bluesky (default: the checkpoint's, else vector): BlueSky flies the episodes (one at a time, num_envs = 1) and its own
               conflict detection (3 nm zone) referees them beside the project's LOS count
+  workers     processes that share the episodes (default 1); for backend=bluesky, which flies one episode
+              per process, set it to the cores you have. Worker w = 1..N plays the seed stream "eval/w"
   export_scn  PATH: also play one more episode and write it as a BlueSky scenario (.scn) for BlueSky's IC
   seed        the run seed (default: the checkpoint's); episodes come from derive_seed(seed, "eval"),
               a stream training never uses
@@ -53,7 +55,7 @@ RAW = {"checkpoint", "out", "case", "backend", "policy", "device", "export_scn"}
 DEFAULTS = {
     "checkpoint": None, "policy": None, "case": None, "aircraft": None, "episodes": 200, "greedy": True,
     "num_envs": 50, "backend": None, "seed": None, "out": None, "threads": None, "device": "cpu",
-    "progress": True, "export_scn": None,
+    "progress": True, "export_scn": None, "workers": 1,
 }
 ACTOR_PREFIX = "actor_network_params."  # ClipPPOLoss's state dict: the actor's weights under this prefix
 
@@ -74,7 +76,7 @@ def parse_args(argv: list[str]) -> tuple[dict, dict]:
         opts[key] = value if key in RAW else _yaml_value(key, value)
         if opts[key] in ("", "null", "None"):
             opts[key] = None
-    for key in ("aircraft", "episodes", "num_envs", "threads"):
+    for key in ("aircraft", "episodes", "num_envs", "threads", "workers"):
         v = opts[key]
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
             raise ConfigError(f"{key} = {v!r}: must be a positive integer")
@@ -181,23 +183,61 @@ def default_out(opts: dict, case: str, aircraft: int) -> Path:
 
 
 # ----- the evaluation ----------------------------------------------------------------------------------------
+def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shard: int, device, progress):
+    """One process's share of an evaluation: shard 0 is the single-process evaluation's episode stream."""
+    from atc_torchrl import make_env
+    from atc_torchrl.evaluation.rollout import play
+    from atc_torchrl.utils.seeding import derive_seed
+
+    if shard:  # worker processes: torch threads as the parent's, own action-sampling streams
+        torch.set_num_threads(1)
+        for m in policy.modules():
+            if isinstance(getattr(m, "generator", None), torch.Generator):
+                m.generator.manual_seed(derive_seed(seed, f"eval/actions/{shard}"))
+    cfg = dict(cfg)
+    env_seed = derive_seed(seed, "eval" if shard == 0 else f"eval/{shard}")
+    env = make_env(cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"),
+                   seed=env_seed, device=device, **cfg)
+    return play(env, policy, episodes, progress=progress, desc="eval"), env_seed
+
+
+def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device):
+    """`workers` spawned processes (BlueSky is one simulator per process), the episodes split evenly."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    sizes = [episodes // workers + (w < episodes % workers) for w in range(workers)]
+    t0 = time.perf_counter()
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, False)
+                   for w, n in enumerate(sizes) if n]
+        parts = []
+        for f in futures:
+            parts.append(f.result()[0])
+            log.info("evaluation worker %d/%d done", len(parts), len(futures))
+    raw = {k: sum((p[k] for p in parts), []) for k, v in parts[0].items() if isinstance(v, list) and k != "actions"}
+    raw["actions"] = [sum(p["actions"][i] for p in parts) for i in range(3)]
+    raw["agent_steps"] = sum(p["agent_steps"] for p in parts)
+    raw["wall_s"] = time.perf_counter() - t0
+    return raw
+
+
 def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int, backend=None,
-                    device="cpu", progress: bool = True) -> tuple[dict, dict]:
+                    device="cpu", progress: bool = True, workers: int = 1) -> tuple[dict, dict]:
     """Play `episodes` fresh episodes (env seed derive_seed(seed, "eval")) -> (summary, raw play() result).
 
-    Usable from training code too: pass any torchrl policy and the env config as a plain dict."""
-    from atc_torchrl import make_env
-    from atc_torchrl.evaluation.rollout import play, summarize
+    Usable from training code too: pass any torchrl policy and the env config as a plain dict. workers > 1
+    spreads the episodes over that many processes (their seed streams "eval/1", "eval/2", ...)."""
+    from atc_torchrl.evaluation.rollout import summarize
     from atc_torchrl.training.loop import resolve_env_cfg
-    from atc_torchrl.utils.seeding import derive_seed
 
     backend = backend or env_cfg.get("backend", "vector")
     num_envs = 1 if backend == "bluesky" else min(num_envs, episodes)  # BlueSky: one episode per process
     cfg = resolve_env_cfg({**env_cfg, "backend": backend}, num_envs)
-    env_seed = derive_seed(seed, "eval")
-    env = make_env(cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"),
-                   seed=env_seed, device=device, **cfg)
-    raw = play(env, policy, episodes, progress=progress, desc="eval")
+    if workers > 1:
+        raw, env_seed = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device), None
+    else:
+        raw, env_seed = _play_shard(policy, cfg, episodes, num_envs, seed, 0, device, progress)
     summary = summarize(raw)
     n = max(len(raw["score"]), 1)
     aircraft = sum(raw["aircraft"]) or 1
@@ -213,6 +253,7 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
         wall_s=round(raw["wall_s"], 2),
         eval_seed=env_seed,
         num_envs=num_envs,
+        workers=workers,
         compile=bool(cfg.get("compile", False)),
         backend=backend,
     )
@@ -264,7 +305,7 @@ def evaluate(argv: list[str]) -> dict:
              what["checkpoint"] or f"the {what['policy']} policy", env_cfg["case"], env_cfg["aircraft"],
              opts["episodes"], {True: "greedy", False: "sampled", None: "scripted"}[greedy], seed)
     summary, raw = evaluate_policy(policy, env_cfg, opts["episodes"], opts["num_envs"], seed, opts["backend"],
-                                   opts["device"], opts["progress"])
+                                   opts["device"], opts["progress"], opts["workers"])
     out.mkdir(parents=True, exist_ok=True)
     write_episodes(out / "episodes.csv", raw, summary["episodes"])
     result = {**what, "case": env_cfg["case"], "aircraft": env_cfg["aircraft"], "greedy": greedy,
