@@ -43,22 +43,24 @@ def _bluesky(workdir: Path | None = None):
     """The initialised `bluesky` module of this process (the first call takes ~7 s, ~12 s with a cold cache)."""
     if _STATE["bs"] is not None:
         return _STATE["bs"]
-    try:
-        import bluesky as bs
-        import bluesky.stack.simstack as simstack
-    except ImportError as exc:
-        raise ConfigError(f"env.backend = 'bluesky': {INSTALL_HINT} ({exc})") from None
-    # BlueSky's CD builds numpy matrices every step: silence numpy's PendingDeprecationWarning about them.
-    warnings.filterwarnings("ignore", category=PendingDeprecationWarning, module=r"numpy\.matrixlib")
-    workdir = Path(workdir or default_workdir())
-    workdir.mkdir(parents=True, exist_ok=True)
-    # Worker processes start together: one at a time builds the navdata cache, the others then read it.
-    with open(workdir / ".init.lock", "w") as lock, contextlib.redirect_stdout(sys.stderr):
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    # BlueSky prints its load messages: they go to stderr (stdout carries results).
+    with contextlib.redirect_stdout(sys.stderr):
         try:
-            bs.init(mode="sim", detached=True, workdir=str(workdir))
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+            import bluesky as bs  # only this before init: submodules pick e.g. compiled geo from its settings
+        except ImportError as exc:
+            raise ConfigError(f"env.backend = 'bluesky': {INSTALL_HINT} ({exc})") from None
+        # BlueSky's CD builds numpy matrices every step: silence numpy's PendingDeprecationWarning about them.
+        warnings.filterwarnings("ignore", category=PendingDeprecationWarning, module=r"numpy\.matrixlib")
+        workdir = Path(workdir or default_workdir())
+        workdir.mkdir(parents=True, exist_ok=True)
+        # Worker processes start together: one at a time builds the navdata cache, the others then read it.
+        with open(workdir / ".init.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                bs.init(mode="sim", detached=True, workdir=str(workdir))
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+        import bluesky.stack.simstack as simstack
 
     # Command replies come back through simstack.echo: capture them so a refused command raises.
     def echo(text="", flags=0, to_group=b""):
