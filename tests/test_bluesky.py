@@ -241,3 +241,25 @@ def test_worker_failure_is_one_clear_error(tmp_path, monkeypatch):
                 pass
     finally:
         collector.shutdown()
+
+
+def test_calibration_matches_the_fast_backend(capsys, monkeypatch):
+    """scripts/calibrate_bluesky.py: BlueSky's measured rates, envelopes and initial speed, for both models,
+    agree with the fast backend's configuration (exit code 0 only if every figure is within tolerance)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "scripts"))
+    try:
+        import calibrate_bluesky
+    finally:
+        sys.path.pop(0)
+    assert calibrate_bluesky.main([]) == 0
+    table = capsys.readouterr().out
+    assert table.count("| ok |") == 14 and "OFF" not in table
+    # The old guess for OpenAP (a constant 0.55 m/s^2 deceleration) is caught.
+    from dataclasses import replace
+
+    from atc_torchrl.sim.dynamics import make_dynamics
+
+    old = replace(make_dynamics("openap"), rate_profile=(), decel_ms2=0.55)
+    monkeypatch.setattr(calibrate_bluesky, "make_dynamics", lambda model: old)
+    assert calibrate_bluesky.main(["--models", "openap"]) == 1
+    assert "| openap | deceleration rate, mean over the sweep | 0.526 | 0.550 | m/s^2 | OFF |" in capsys.readouterr().out
