@@ -263,3 +263,25 @@ def test_calibration_matches_the_fast_backend(capsys, monkeypatch):
     monkeypatch.setattr(calibrate_bluesky, "make_dynamics", lambda model: old)
     assert calibrate_bluesky.main(["--models", "openap"]) == 1
     assert "| openap | deceleration rate, mean over the sweep | 0.526 | 0.550 | m/s^2 | OFF |" in capsys.readouterr().out
+
+
+def test_training_in_bluesky(tmp_path):
+    """train() with env.backend=bluesky, in-process (one episode stream), then its refereed evaluation."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from atc_torchrl.training.loop import train
+
+    conf = os.path.join(os.path.dirname(__file__), "..", "conf")
+    base = ["env.backend=bluesky", "env.case=B", "env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60",
+            "model.enc_dim=16", "model.hidden_dim=32", "collector.steps=60", "train.iterations=3",
+            "train.episodes=null", "train.eval_episodes=1", "logger.wandb.enabled=false", "threads=1"]
+    with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
+        bad = OmegaConf.to_container(compose("config", overrides=base + ["collector.parallel_episodes=4"]))
+        good = OmegaConf.to_container(compose("config", overrides=base + ["collector.parallel_episodes=1"]))
+    with pytest.raises(ConfigError, match="one episode per process.*collector.workers=4"):
+        train(bad, tmp_path / "bad")
+    result = train(good, tmp_path / "run")
+    assert result["iterations"] == 3 and result["episodes"] >= 1
+    assert result["eval"]["backend"] == "bluesky" and "bluesky_cd_los_pairs_per_episode" in result["eval"]
+    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
