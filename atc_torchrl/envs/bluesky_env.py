@@ -43,7 +43,7 @@ class BlueSkyEnv(ATCEnv):
                 f"come from BlueSky's {cfg.performance} model; only {list(COMMANDED)} can be set"
             )
         self.sim = BlueSkySim(cfg.performance, cfg.bluesky.dt_s, cfg.los_nm, cfg.bluesky.workdir)
-        self.seed_value, self.episode = int(seed), -1
+        self.episode = -1  # episodes begun - 1: with the env seed, it names an episode to replay
         super().__init__(replace(cfg, compile=False), num_envs=1, seed=seed, device=device)
         self._motion = self._motion_bluesky
         self.sector = self.sectors.sectors[0]
@@ -53,6 +53,10 @@ class BlueSkyEnv(ATCEnv):
         stats = self.observation_spec["stats"]
         for key in REFEREE_KEYS:
             stats[key] = Unbounded((1,), dtype=torch.int64, device=self.device)
+
+    def _set_seed(self, seed):
+        super()._set_seed(seed)
+        self.seed_value = int(seed or 0)
 
     # ----- failures name the episode ---------------------------------------------------------------------
     def _failure(self, exc: Exception) -> BlueSkyError:
