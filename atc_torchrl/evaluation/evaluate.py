@@ -198,10 +198,11 @@ def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shar
     env_seed = derive_seed(seed, "eval" if shard == 0 else f"eval/{shard}")
     env = make_env(cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"),
                    seed=env_seed, device=device, **cfg)
-    return play(env, policy, episodes, progress=progress, desc="eval"), env_seed
+    desc, position = ("eval", None) if shard == 0 else (f"eval worker {shard}", shard - 1)  # a bar each
+    return play(env, policy, episodes, progress=progress, desc=desc, position=position), env_seed
 
 
-def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device):
+def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress):
     """`workers` spawned processes (BlueSky is one simulator per process), the episodes split evenly."""
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -209,7 +210,7 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device):
     sizes = [episodes // workers + (w < episodes % workers) for w in range(workers)]
     t0 = time.perf_counter()
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, False)
+        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, progress)
                    for w, n in enumerate(sizes) if n]
         parts = []
         for f in futures:
@@ -235,7 +236,7 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     num_envs = 1 if backend == "bluesky" else min(num_envs, episodes)  # BlueSky: one episode per process
     cfg = resolve_env_cfg({**env_cfg, "backend": backend}, num_envs)
     if workers > 1:
-        raw, env_seed = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device), None
+        raw, env_seed = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress), None
     else:
         raw, env_seed = _play_shard(policy, cfg, episodes, num_envs, seed, 0, device, progress)
     summary = summarize(raw)

@@ -25,7 +25,7 @@ class ConstantPolicy(TensorDictModuleBase):
 
 
 @torch.no_grad()
-def play(env, policy, episodes: int, progress: bool = True, desc: str = "episodes") -> dict:
+def play(env, policy, episodes: int, progress: bool = True, desc: str = "episodes", position=None) -> dict:
     """Run until `episodes` episodes have finished; episodes are ordered by the step they end at, ties by
     environment index (the paper's convention for rolling scores). Returns per-episode stats as lists,
     the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
@@ -39,7 +39,7 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     done_stats = {k: [] for k in keys}
     actions = torch.zeros(3, dtype=torch.long)
     agent_steps, t0 = 0, time.perf_counter()
-    bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0)
+    bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0, position=position)
     while len(done_stats["score"]) < episodes:  # (quota x envs >= episodes; the extra are cut below)
         td = policy(td)
         mask = td.get(("agents", "mask"))
