@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from atc_torchrl.errors import ConfigError
+from atc_torchrl.sim.dynamics import KT
 from atc_torchrl.sim.scenario_file import PERF_MODELS, setup_commands
 
 INSTALL_HINT = 'BlueSky is not installed: pip install -e ".[bluesky]" (bluesky-simulator==1.1.1)'
-KT = 1852.0 / 3600.0  # m/s per knot
 
 
 class BlueSkyError(RuntimeError):

@@ -32,22 +32,22 @@ def isa(alt_m: float) -> tuple[float, float]:
     return p, p / (R_AIR * temp)
 
 
+def _airspeed(v_kt: float, p_from: float, rho_from: float, p_to: float, rho_to: float) -> float:
+    """The airspeed with the same impact pressure in another air state (compressible, isentropic): CAS and
+    TAS are the same impact pressure seen in sea-level ISA air and in the air at altitude."""
+    v = v_kt * KT
+    qdyn = p_from * ((1.0 + rho_from * v * v / (7.0 * p_from)) ** 3.5 - 1.0)
+    return math.sqrt(7.0 * p_to / rho_to * ((1.0 + qdyn / p_to) ** (2.0 / 7.0) - 1.0)) / KT
+
+
 def cas_to_tas(cas_kt: float, alt_ft: float) -> float:
     """Compressible CAS -> TAS (the formula of BlueSky's vcas2tas)."""
-    p, rho = isa(alt_ft * FT)
-    cas = cas_kt * KT
-    qdyn = P0 * ((1.0 + RHO0 * cas * cas / (7.0 * P0)) ** 3.5 - 1.0)
-    tas = math.sqrt(7.0 * p / rho * ((1.0 + qdyn / p) ** (2.0 / 7.0) - 1.0))
-    return tas / KT
+    return _airspeed(cas_kt, P0, RHO0, *isa(alt_ft * FT))
 
 
 def tas_to_cas(tas_kt: float, alt_ft: float) -> float:
     """Compressible TAS -> CAS, the inverse of cas_to_tas (BlueSky's vtas2cas)."""
-    p, rho = isa(alt_ft * FT)
-    tas = tas_kt * KT
-    qdyn = p * ((1.0 + rho * tas * tas / (7.0 * p)) ** 3.5 - 1.0)
-    cas = math.sqrt(7.0 * P0 / RHO0 * ((1.0 + qdyn / P0) ** (2.0 / 7.0) - 1.0))
-    return cas / KT
+    return _airspeed(tas_kt, *isa(alt_ft * FT), P0, RHO0)
 
 
 @dataclass(frozen=True)
@@ -150,7 +150,7 @@ OPENAP_RATE_PROFILE = (
     (334.7, 0.5225), (344.7, 0.5094), (355.0, 0.5002), (365.2, 0.5),
 )
 PERFORMANCE_MODELS = {
-    "legacy": Dynamics(cas_min_kt=154.77, cas_max_kt=346.8),
+    "legacy": Dynamics(),
     "openap": Dynamics(name="openap", cas_min_kt=130.24, cas_max_kt=316.85, rate_profile=OPENAP_RATE_PROFILE),
 }
 

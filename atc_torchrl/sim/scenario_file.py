@@ -10,6 +10,7 @@ import os
 from pathlib import Path
 
 from atc_torchrl.airspace.geo import initial_bearing_deg
+from atc_torchrl.sim.vector import ACCELERATE, DECELERATE
 
 
 PERF_MODELS = {"legacy": "LEGACY", "openap": "OPENAP"}  # our name -> BlueSky's PERFBASE implementation
@@ -77,8 +78,6 @@ def creation(env, slots) -> list[str]:
 
 def advisories(env, slots, actions, cas_now) -> list[str]:
     """One SPD per active aircraft: decelerate / accelerate command their targets, hold its current CAS."""
-    from atc_torchrl.sim.vector import ACCELERATE, DECELERATE
-
     d = env.dynamics
     target = {DECELERATE: d.cas_decel_target_kt, ACCELERATE: d.cas_accel_target_kt}
     return [speed_command(env.acids[k], target.get(a, c)) for k, a, c in zip(slots, actions, cas_now)]
