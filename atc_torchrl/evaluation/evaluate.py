@@ -194,10 +194,8 @@ def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shar
         for m in policy.modules():
             if isinstance(getattr(m, "generator", None), torch.Generator):
                 m.generator.manual_seed(derive_seed(seed, f"eval/actions/{shard}"))
-    cfg = dict(cfg)
     env_seed = derive_seed(seed, "eval" if shard == 0 else f"eval/{shard}")
-    env = make_env(cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"),
-                   seed=env_seed, device=device, **cfg)
+    env = make_env(num_envs=num_envs, seed=env_seed, device=device, **cfg)
     desc, position = ("eval", None) if shard == 0 else (f"eval worker {shard}", shard - 1)  # a bar each
     return play(env, policy, episodes, progress=progress, desc=desc, position=position), env_seed
 
@@ -223,7 +221,7 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progre
     return raw
 
 
-def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int, backend=None,
+def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int,
                     device="cpu", progress: bool = True, workers: int = 1) -> tuple[dict, dict]:
     """Play `episodes` fresh episodes (env seed derive_seed(seed, "eval")) -> (summary, raw play() result).
 
@@ -232,9 +230,9 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     from atc_torchrl.evaluation.rollout import summarize
     from atc_torchrl.training.loop import resolve_env_cfg
 
-    backend = backend or env_cfg.get("backend", "vector")
+    backend = env_cfg.get("backend", "vector")
     num_envs = 1 if backend == "bluesky" else min(num_envs, episodes)  # BlueSky: one episode per process
-    cfg = resolve_env_cfg({**env_cfg, "backend": backend}, num_envs)
+    cfg = resolve_env_cfg(env_cfg, num_envs)
     if workers > 1:
         raw, env_seed = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress), None
     else:
@@ -298,6 +296,8 @@ def evaluate(argv: list[str]) -> dict:
         env_cfg["case"] = opts["case"]
     if opts["aircraft"] is not None:
         env_cfg["aircraft"] = opts["aircraft"]
+    if opts["backend"] is not None:
+        env_cfg["backend"] = opts["backend"]
     EnvConfig.from_dict(resolve_env_cfg(env_cfg, opts["num_envs"]))  # a bad env.FIELD fails before any work
     out = Path(opts["out"]) if opts["out"] else default_out(opts, env_cfg["case"], env_cfg["aircraft"])
 
@@ -305,8 +305,8 @@ def evaluate(argv: list[str]) -> dict:
     log.info("evaluating %s on case %s, %d aircraft, %d episodes (%s), seed %d",
              what["checkpoint"] or f"the {what['policy']} policy", env_cfg["case"], env_cfg["aircraft"],
              opts["episodes"], {True: "greedy", False: "sampled", None: "scripted"}[greedy], seed)
-    summary, raw = evaluate_policy(policy, env_cfg, opts["episodes"], opts["num_envs"], seed, opts["backend"],
-                                   opts["device"], opts["progress"], opts["workers"])
+    summary, raw = evaluate_policy(policy, env_cfg, opts["episodes"], opts["num_envs"], seed,
+                                   device=opts["device"], progress=opts["progress"], workers=opts["workers"])
     out.mkdir(parents=True, exist_ok=True)
     write_episodes(out / "episodes.csv", raw, summary["episodes"])
     result = {**what, "case": env_cfg["case"], "aircraft": env_cfg["aircraft"], "greedy": greedy,
@@ -324,10 +324,8 @@ def export_scenario(policy, env_cfg: dict, opts: dict, seed: int, what: dict) ->
     from atc_torchrl.training.loop import resolve_env_cfg
     from atc_torchrl.utils.seeding import derive_seed
 
-    cfg = resolve_env_cfg({**env_cfg, "backend": opts["backend"] or env_cfg.get("backend", "vector")}, 1)
     env_seed = derive_seed(seed, "eval/scenario")
-    env = make_env(cfg.pop("case"), aircraft=cfg.pop("aircraft"), backend=cfg.pop("backend"), seed=env_seed,
-                   device=opts["device"], **cfg)
+    env = make_env(seed=env_seed, device=opts["device"], **resolve_env_cfg(env_cfg, 1))
     desc = (f"policy {what['checkpoint'] or what['policy']}, case {env_cfg['case']}, {env_cfg['aircraft']} "
             f"aircraft, {env.cfg.backend} backend, {env.cfg.performance} performance, env seed {env_seed}")
     path, stats = export_episode(env, policy, opts["export_scn"], desc)

@@ -15,10 +15,7 @@ from atc_torchrl.utils.seeding import derive_seed
 
 def env_factory(env_cfg: dict, num_envs: int, seed: int, device="cpu"):
     """A picklable constructor (worker processes are spawned)."""
-    cfg = dict(env_cfg)
-    return functools.partial(
-        make_env, case=cfg.pop("case"), num_envs=num_envs, aircraft=cfg.pop("aircraft"), seed=seed, device=device, **cfg
-    )
+    return functools.partial(make_env, num_envs=num_envs, seed=seed, device=device, **env_cfg)
 
 
 def make_collector(env_cfg: dict, policy, workers: int, envs_per_worker: int, steps: int, seed: int, env=None):
