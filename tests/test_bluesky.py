@@ -98,9 +98,10 @@ def test_parity_whole_episode(case, performance):
 def test_specs_and_reset_without_leaks():
     env = make_env("C", backend="bluesky", aircraft=8, seed=5)
     check_env_specs(env)
-    td = env.reset()
+    env.reset()
+    g = torch.Generator().manual_seed(1)
     for _ in range(40):
-        td = env.step(actions(env, torch.Generator().manual_seed(1)))["next"]
+        env.step(actions(env, g))
     assert env.sim.bs.traf.ntraf == int(env.active.sum()) > 0
     sim_before = env.sim.bs.sim
     env.reset()  # a new episode: BlueSky keeps running (no re-init), only the traffic is replaced
@@ -131,11 +132,10 @@ def test_not_installed_names_the_extra(monkeypatch):
 
 def test_failure_names_episode_and_seed():
     env = make_env("B", backend="bluesky", aircraft=6, seed=11)
-    td = env.reset()
+    env.reset()
     env.sim.bs.traf.delete(0)  # BlueSky loses an aircraft behind the env's back
     with pytest.raises(BlueSkyError, match=r"episode 0 \(env seed 11, case B.*no longer in BlueSky"):
         env.step(actions(env, torch.Generator()))
-    del td
 
 
 def test_one_simulator_per_process():
