@@ -8,6 +8,10 @@ class ConfigError(ValueError):
     """A user-facing input problem: the message says which field is wrong and how to fix it."""
 
 
+class SimulatorError(RuntimeError):
+    """A simulator failed mid-episode; the message names the episode, env seed, case and step to replay."""
+
+
 class WorkerFailure(RuntimeError):
     """A collector worker process failed; the message is the worker's own error (episode, seed, cause)."""
 
@@ -22,3 +26,19 @@ def report_failure(message: str):
     if path:
         with open(path, "a") as f:
             f.write(message.rstrip() + "\n")
+
+
+class WriteError(RuntimeError):
+    """An output could not be written (disk full, read-only folder); nothing partial was left behind."""
+
+
+class TrainingDiverged(RuntimeError):
+    """Too many non-finite losses or gradients in a row: the run stops and keeps its last good checkpoint."""
+
+
+class Interrupted(RuntimeError):
+    """SIGINT or SIGTERM: the run saved a final checkpoint and stops (exit 128 + signal number)."""
+
+    def __init__(self, signum: int, message: str):
+        super().__init__(message)
+        self.signum = signum

@@ -1,31 +1,17 @@
-# atc-torchrl: D2MAV-A training. Compose with groups, e.g.
+# atc-torchrl: D2MAV-A training. Every field, its type, default and meaning is in the schemas of
+# atc_torchrl/config.py (and atc_torchrl/envs/config.py for env); these files only choose among them.
 #   python train.py +case=C collector.workers=30
 #   python train.py -m +case=A,B algo.lr=1e-4,3e-4
+#   python train.py train.episodes=2000 algo.lr=3e-4 resume=runs/.../checkpoints/last.pt
 defaults:
+  - base_config
   - env: default
   - model: d2mav_a
   - algo: ppo
   - collector: default
   - logger: default
   - _self_
-
-seed: 0
-threads: 2            # learner's torch threads (set explicitly: MultiSyncCollector would lower it)
-resume: null          # path to a checkpoint (.pt) to continue: counters, optimiser, RNG streams
-init_from: null       # path to a checkpoint whose network weights start this run (transfer study)
-
-train:                # stop at whichever budget comes first (null = no limit)
-  episodes: 300
-  iterations: null
-  minutes: null
-  eval_episodes: 50   # greedy evaluation episodes at the end (a seed stream training never uses); 0 = none
-
-convergence:
-  window: 150         # the paper's rolling window
-  stop: false         # stop training at convergence
-
-checkpoint:
-  every: 10           # iterations between checkpoints/last.pt (best.pt on every new best rolling score)
+  - override hydra/job_logging: none   # the run's own log goes to <run dir>/train.log (atc_torchrl/utils/report.py)
 
 hydra:
   run:

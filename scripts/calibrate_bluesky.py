@@ -30,12 +30,12 @@ def sweep(sim: BlueSkySim, acid: str, command_kt: float, seconds: int) -> np.nda
     for i in range(seconds + 1):
         r = sim.read([acid])
         rows.append((r["tas"][0], r["cas"][0], r["acc"][0] * KT))
-        sim.advance(1.0)
+        sim.fly(1.0)
     return np.array(rows)
 
 
 def measure(model: str) -> dict:
-    sim = BlueSkySim(model, sub_dt=1.0)
+    sim = BlueSkySim(performance=model, sub_dt=1.0)
     sim.clear()
     d = make_dynamics(model)
     # Three aircraft far apart on parallel east-bound tracks: one climbs the speed range, one descends it.
@@ -43,7 +43,7 @@ def measure(model: str) -> dict:
         lat = 30.0 + 3 * i
         sim.run([f"CRE {acid} A320 {lat} -120 90 {d.altitude_ft:.0f} {d.cas_init_kt}",
                  f"ADDWPT {acid} {lat} -60", f"LNAV {acid} ON", f"VNAV {acid} OFF"], record=False)
-    sim.advance(1.0)
+    sim.fly(1.0)
     init = sim.read(["UP"])
     up = sweep(sim, "UP", 600.0, 600)  # far above any envelope: climbs to the ceiling
     floor = sweep(sim, "FLOOR", 50.0, 600)  # far below: descends to the floor

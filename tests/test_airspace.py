@@ -1,6 +1,9 @@
 """Airspace geometry vs independent great-circle references, sector-file validation, SectorSet tensors."""
 
 import dataclasses
+import re
+import warnings
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -10,9 +13,10 @@ from atc_torchrl.airspace import (
     EARTH_RADIUS_NM, Sector, SectorSet, aeqd_forward, aeqd_inverse, case_names, great_circle_nm,
     load_sector, resolve_case,
 )
+from atc_torchrl.airspace.sector import SectorWarning
 from atc_torchrl.errors import ConfigError
 
-# Rounded reference lengths (nm) from shared/reference/case_studies.md
+# Rounded reference lengths (nm) from docs/reference/case_studies.md
 REF_LENGTH = {"A": [224.6, 224.6], "B": [111.5, 110.5, 114.6], "C": [253.8, 224.6, 189.4]}
 EXPECTED_PAIRS = {"A": [(0, 1)], "B": [(0, 2), (1, 2)], "C": [(0, 1), (0, 2), (1, 2)]}
 
@@ -282,3 +286,72 @@ def test_unknown_case_missing_file_and_case_d(tmp_path):
         load_sector("D")
     with pytest.raises(ConfigError, match=r"routes\[0\]\.waypoints"):
         Sector.from_dict({"routes": [{"waypoints": [[1, 2]]}]}, source="<test>")
+
+
+# ---------------------------------------------------------------- overlapping routes warn
+
+
+def write_routes(tmp_path, routes, center=None, name="mine.yaml"):
+    """A sector file in the shipped cases' format: one flow-style line per route."""
+    lines = ([f"center: {list(center)}"] if center else []) + ["routes:"]
+    lines += [f"  - {{name: R{i}, waypoints: {[[float(v) for v in p] for p in w]}}}" for i, w in enumerate(routes)]
+    p = tmp_path / name
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def load_quietly(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SectorWarning)  # any overlap warning fails the test
+        return load_sector(path)
+
+
+@pytest.mark.parametrize("case", ["A", "B", "C"])
+def test_crossing_routes_do_not_warn(tmp_path, case):
+    p = tmp_path / f"{case}.yaml"  # the shipped file, loaded as a user's file
+    p.write_text(resources.files("atc_torchrl.airspace").joinpath("cases", f"{case}.yaml").read_text())
+    assert len(load_quietly(p).crossings) == len(EXPECTED_PAIRS[case])
+    load_quietly(case)
+    # parallel routes 6 nm apart, and two routes meeting end to end on one line, share no stretch either
+    load_quietly(write_routes(tmp_path, [[[41.0, -95.0], [41.0, -91.0]], [[41.1, -95.0], [41.1, -91.0]]]))
+    load_quietly(write_routes(tmp_path, [[[41.0, -95.0], [41.0, -93.0]], [[41.0, -93.0], [41.0, -91.0]]]))
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_identical_routes_warn(tmp_path, reverse):
+    w = load_sector("C").waypoints_latlon[0].tolist()
+    p = write_routes(tmp_path, [w, w[::-1] if reverse else w])
+    with pytest.warns(SectorWarning) as rec:
+        load_sector(p)
+    (msg,) = [str(r.message) for r in rec]
+    assert str(p) in msg and "'R0' and 'R1'" in msg and "merge them" in msg and "separate them" in msg
+    assert ("the same path flown the other way" if reverse else "are identical") in msg
+
+
+def test_route_sharing_a_stretch_warns_with_its_length(tmp_path):
+    # R1 joins R0's line at a quarter of its length, follows it to three quarters, then leaves: the shared
+    # stretch is half of R0 (its joining legs cross R0 at large angles and do not count)
+    center = (41.0, -93.0)
+    ends = aeqd_forward(np.array([41.0, 41.0]), np.array([-95.0, -91.0]), center)
+    on_r0 = [aeqd_inverse(*(ends[0] + f * (ends[1] - ends[0])), center) for f in (0.25, 0.75)]
+    p = write_routes(tmp_path, [[[41.0, -95.0], [41.0, -91.0]], [[42.0, -95.5], *on_r0, [40.0, -90.5]]], center)
+    with pytest.warns(SectorWarning, match=r"'R0' and 'R1' overlap for [\d.]+ nm") as rec:
+        sec = load_sector(p)
+    (msg,) = [str(r.message) for r in rec]
+    assert str(p) in msg and "the same way" in msg and "merge them" in msg
+    shared = float(re.search(r"overlap for ([\d.]+) nm", msg).group(1))
+    assert shared == pytest.approx(sec.route_length[0] / 2, abs=0.1)
+    a0, a1 = map(float, re.search(r"R0 from ([\d.]+) to ([\d.]+) nm", msg).groups())
+    assert (a0, a1) == pytest.approx((sec.route_length[0] / 4, 3 * sec.route_length[0] / 4), abs=0.1)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_route_with_a_waypoint_added_warns(tmp_path, reverse):
+    # route 1 = route 0 plus its lat/lon midpoint: 2.2 nm off the straight leg, nearly collinear all along
+    w = load_sector("C").waypoints_latlon[0]
+    added = [w[0].tolist(), w.mean(0).tolist(), w[1].tolist()]
+    p = write_routes(tmp_path, [w.tolist(), added[::-1] if reverse else added])
+    with pytest.warns(SectorWarning, match="opposite ways" if reverse else "the same way") as rec:
+        sec = load_sector(p)
+    shared = float(re.search(r"overlap for ([\d.]+) nm", str(rec[0].message)).group(1))
+    assert len(rec) == 1 and shared == pytest.approx(sec.route_length[0], abs=0.2)

@@ -1,4 +1,4 @@
-"""The BlueSky backend (env.backend = bluesky) and the fast backend checked against it.
+"""The BlueSky backend (env.simulator = bluesky) and the fast backend checked against it.
 
 Parity: the same sector, arrivals and action sequence flown by both backends, for each case and both
 performance models, over whole 30-aircraft episodes. Stated tolerances: positions within 0.1 nm and speeds
@@ -30,7 +30,7 @@ from atc_torchrl import make_env
 from atc_torchrl.envs.separation import FAR, closest_approach
 from atc_torchrl.errors import ConfigError
 from atc_torchrl.sim import bluesky as bsmod
-from atc_torchrl.sim.bluesky import BlueSkyError
+from atc_torchrl.errors import SimulatorError
 
 POS_TOL_NM, SPEED_TOL_KT = 0.1, 0.2
 
@@ -46,7 +46,7 @@ def actions(env, generator):
 def fly_both(case, performance, aircraft=30, seed=3):
     """Step both backends with the same advisories until both episodes end; the largest differences."""
     kw = dict(aircraft=aircraft, seed=seed, on_los="continue", performance=performance)
-    envs = make_env(case, backend="vector", **kw), make_env(case, backend="bluesky", **kw)
+    envs = make_env(case, simulator="vector", **kw), make_env(case, simulator="bluesky", **kw)
     outs = [env.reset() for env in envs]
     g = torch.Generator().manual_seed(seed)
     pos_err = speed_err = 0.0
@@ -96,7 +96,7 @@ def test_parity_whole_episode(case, performance):
 
 
 def test_specs_and_reset_without_leaks():
-    env = make_env("C", backend="bluesky", aircraft=8, seed=5)
+    env = make_env("C", simulator="bluesky", aircraft=8, seed=5)
     check_env_specs(env)
     env.reset()
     g = torch.Generator().manual_seed(1)
@@ -106,44 +106,44 @@ def test_specs_and_reset_without_leaks():
     sim_before = env.sim.bs.sim
     env.reset()  # a new episode: BlueSky keeps running (no re-init), only the traffic is replaced
     assert env.sim.bs.sim is sim_before
-    assert env.episode >= 1
-    entered = [env.acids[k] for k in env.state["entered"][0].nonzero().squeeze(-1).tolist()]
+    assert env.episodes_started >= 2
+    entered = [env.sim.commands.acids[k] for k in env.state["entered"][0].nonzero().squeeze(-1).tolist()]
     assert sorted(env.sim.aircraft) == sorted(entered)
     assert env.sim.referee_pairs == set() and env.sim.t == 0.0
 
 
 def test_bad_input_errors():
     with pytest.raises(ConfigError, match="one episode per process"):
-        make_env("A", backend="bluesky", num_envs=2)
+        make_env("A", simulator="bluesky", num_envs=2)
     with pytest.raises(ConfigError, match="BlueSky's legacy model"):
-        make_env("A", backend="bluesky", dynamics={"accel_ms2": 0.3})
-    with pytest.raises(ConfigError, match="backend"):
-        make_env("A", backend="xplane")
+        make_env("A", simulator="bluesky", dynamics={"accel_ms2": 0.3})
+    with pytest.raises(ConfigError, match="simulator"):
+        make_env("A", simulator="xplane")
     with pytest.raises(ConfigError, match="dt_s"):
-        make_env("A", backend="bluesky", bluesky={"dt_s": 5.0})
+        make_env("A", simulator="bluesky", bluesky={"dt_s": 5.0})
 
 
 def test_not_installed_names_the_extra(monkeypatch):
     monkeypatch.setitem(bsmod._STATE, "bs", None)
     monkeypatch.setitem(sys.modules, "bluesky", None)  # import bluesky now raises ImportError
     with pytest.raises(ConfigError, match=r'pip install -e "\.\[bluesky\]"'):
-        make_env("A", backend="bluesky")
+        make_env("A", simulator="bluesky")
 
 
 def test_failure_names_episode_and_seed():
-    env = make_env("B", backend="bluesky", aircraft=6, seed=11)
+    env = make_env("B", simulator="bluesky", aircraft=6, seed=11)
     env.reset()
     env.sim.bs.traf.delete(0)  # BlueSky loses an aircraft behind the env's back
-    with pytest.raises(BlueSkyError, match=r"episode 0 \(env seed 11, case B.*no longer in BlueSky"):
+    with pytest.raises(SimulatorError, match=r"bluesky simulator failed in episode 0 \(env seed 11, case B.*no longer in BlueSky"):
         env.step(actions(env, torch.Generator()))
 
 
 def test_one_simulator_per_process():
-    first = make_env("A", backend="bluesky", aircraft=4, seed=1)
+    first = make_env("A", simulator="bluesky", aircraft=4, seed=1)
     first.reset()
-    second = make_env("A", backend="bluesky", aircraft=4, seed=2)
+    second = make_env("A", simulator="bluesky", aircraft=4, seed=2)
     second.reset()  # takes BlueSky over
-    with pytest.raises(BlueSkyError, match="one simulator per"):
+    with pytest.raises(SimulatorError, match="one simulator per"):
         first.step(actions(first, torch.Generator()))
 
 
@@ -162,10 +162,10 @@ class RandomAdvisories:
 
 def replay(path, seconds):
     """Load a .scn with BlueSky's own IC command and fly it; the simulator afterwards."""
-    sim = bsmod.BlueSkySim("legacy")
+    sim = bsmod.BlueSkySim(performance="legacy")
     sim.clear()
     sim.run([f"IC {path}"], record=False)
-    sim.advance(seconds)
+    sim.fly(seconds)
     return sim
 
 
@@ -186,7 +186,7 @@ def test_exported_scenario_replays_in_bluesky(tmp_path):
     assert sim.bs.traf.ntraf == 0
     assert len(sim.referee_pairs) == stats["los_pairs"]
     # The BlueSky backend's own log of the same episode holds the same commands (hold CAS up to rounding).
-    path_b, stats_b = export_episode(make_env("B", backend="bluesky", **kw), RandomAdvisories(0),
+    path_b, stats_b = export_episode(make_env("B", simulator="bluesky", **kw), RandomAdvisories(0),
                                      tmp_path / "blue.scn")
     fast = [line for line in text.splitlines() if not line.startswith("#")]
     blue = [line for line in open(path_b).read().splitlines() if not line.startswith("#")]
@@ -206,22 +206,22 @@ def test_referee_agrees_when_aircraft_are_removed_on_los():
     from atc_torchrl.evaluation.rollout import play
     from atc_torchrl.models import RandomPolicy
 
-    r = play(make_env("C", backend="bluesky", aircraft=30, seed=7), RandomPolicy(seed=1), episodes=2, progress=False)
+    r = play(make_env("C", simulator="bluesky", aircraft=30, seed=7), RandomPolicy(seed=1), episodes=2, progress=False)
     assert sum(r["los_pairs"]) >= 10
     assert r["bluesky_los_pairs"] == r["los_pairs"] and r["bluesky_los_aircraft"] == r["los_aircraft"]
 
 
 def sabotaged_env():
     """A worker's env in which BlueSky loses an aircraft at step 5 (module level: spawned workers import it)."""
-    env = make_env("B", backend="bluesky", aircraft=6, seed=11)
-    sync = env._sync
+    env = make_env("B", simulator="bluesky", aircraft=6, seed=11)
+    update = env.sim.update
 
-    def lose_one(left_now, entering):
-        sync(left_now, entering)
-        if int(env.state["t"][0]) == 5:
+    def lose_one(state, left_now, entering):
+        update(state, left_now, entering)
+        if int(state["t"][0]) == 5:
             env.sim.bs.traf.delete(0)
 
-    env._sync = lose_one
+    env.sim.update = lose_one
     return env
 
 
@@ -230,14 +230,14 @@ def test_worker_failure_is_one_clear_error(tmp_path, monkeypatch):
 
     from atc_torchrl.errors import WorkerFailure
     from atc_torchrl.evaluation.rollout import ConstantPolicy
-    from atc_torchrl.training.loop import _batches
+    from atc_torchrl.training.collect import batches
 
     failure = tmp_path / "worker_failure.txt"
     monkeypatch.setenv(WorkerFailure.FILE_VAR, str(failure))
     collector = MultiSyncCollector([sabotaged_env], ConstantPolicy(1), frames_per_batch=20, total_frames=-1)
     try:
         with pytest.raises(WorkerFailure, match=r"episode 0 \(env seed 11, case B.*no longer in BlueSky"):
-            for _ in _batches(collector, failure):
+            for _ in batches(collector, failure):
                 pass
     finally:
         collector.shutdown()
@@ -270,10 +270,10 @@ def test_training_in_bluesky(tmp_path):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from atc_torchrl.training.loop import train
+    from atc_torchrl.training.trainer import train
 
     conf = os.path.join(os.path.dirname(__file__), "..", "conf")
-    base = ["env.backend=bluesky", "env.case=B", "env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60",
+    base = ["env.simulator=bluesky", "env.case=B", "env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60",
             "model.enc_dim=16", "model.hidden_dim=32", "collector.steps=60", "train.iterations=3",
             "train.episodes=null", "train.eval_episodes=1", "logger.wandb.enabled=false", "threads=1"]
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
@@ -283,5 +283,5 @@ def test_training_in_bluesky(tmp_path):
         train(bad, tmp_path / "bad")
     result = train(good, tmp_path / "run")
     assert result["iterations"] == 3 and result["episodes"] >= 1
-    assert result["eval"]["backend"] == "bluesky" and "bluesky_cd_los_pairs_per_episode" in result["eval"]
+    assert result["eval"]["simulator"] == "bluesky" and "bluesky_cd_los_pairs_per_episode" in result["eval"]
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()

@@ -1,5 +1,5 @@
-"""The TorchRL environment (atc_torchrl.envs.atc_env) against the contract of shared/DESIGN.md and the
-rules of shared/reference/case_studies.md, checked by independent (brute-force or hand-made) references.
+"""The TorchRL environment (atc_torchrl.envs.atc_env) against the contract of docs/reference/contracts.md and the
+rules of docs/reference/case_studies.md, checked by independent (brute-force or hand-made) references.
 
 Episodes are shrunk for speed: 6 aircraft and 3..5-step inter-arrival gaps (arrival 36..60 s), which also
 crowds the routes so that random policies produce losses of separation and shaped rewards.
@@ -611,7 +611,7 @@ def test_intruders_polyline_crossing_twice(tmp_path):
         ({"los_mode": "bogus"}, "los_mode"),
         ({"on_los": "explode"}, "on_los"),
         ({"num_envs": 0}, "num_envs"),
-        ({"backend": "xplane"}, "backend"),
+        ({"simulator": "xplane"}, "simulator"),
         ({"arrival_min_s": 400.0}, "arrival_min_s"),
         ({"arrival_min_s": 5.0, "arrival_max_s": 5.0}, "arrival_min_s"),
         ({"reward": {"psi": -1.0}}, "reward.psi"),

@@ -15,9 +15,9 @@ from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from atc_torchrl import make_env
-from atc_torchrl.evaluation.evaluate import main, parse_args, policy_from_payload
-from atc_torchrl.errors import ConfigError
-from atc_torchrl.training.checkpoint import load_checkpoint
+from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
+from atc_torchrl.evaluation.cli import main
+from atc_torchrl.evaluation.rollout import LogitsPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["env.arrival_min_s=36", "env.arrival_max_s=60"]  # short episodes (~90 steps with 4 aircraft)
@@ -36,7 +36,7 @@ def _run(argv, capsys) -> tuple[int, dict | None, str]:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """A 1-iteration run of a tiny network (4 aircraft, 4 episode streams, 16 steps)."""
-    from atc_torchrl.training.loop import train
+    from atc_torchrl.training.trainer import train
 
     overrides = ["model.enc_dim=16", "model.hidden_dim=32", "env.aircraft=4", "env.arrival_min_s=36",
                  "env.arrival_max_s=60", "env.compile=false", "collector.parallel_episodes=4", "collector.steps=16",
@@ -86,12 +86,15 @@ def test_checkpoint_greedy_is_deterministic(checkpoint, tmp_path, capsys):
 def test_rebuilt_network_matches_trained_actor(checkpoint):
     """The policy loads the actor's weights from the ClipPPOLoss state and acts as torchrl's deterministic
     actor would (argmax of the logits) on every active slot."""
-    from atc_torchrl.training.loop import build
+    from atc_torchrl.training.trainer import Trainer
 
     payload = load_checkpoint(checkpoint)
-    policy, cfg = policy_from_payload(payload, checkpoint)
-    actor, _, loss, _ = build(cfg)
-    loss.load_state_dict(payload["loss"])
+    net, cfg = network_from_checkpoint(payload, checkpoint)
+    policy = LogitsPolicy(net)
+    trainer = Trainer(cfg, checkpoint.parent.parent / "rebuilt")
+    trainer.loss.load_state_dict(payload["loss"])
+    trainer.close()
+    actor = trainer.actor
     trained = dict(actor.named_parameters())
     for name, p in policy.net.named_parameters():  # every weight of the rebuilt net is the trained one
         (match,) = [v for k, v in trained.items() if k == name or k.endswith("." + name)]
@@ -110,20 +113,19 @@ def test_rebuilt_network_matches_trained_actor(checkpoint):
 
 def test_argument_errors(capsys, tmp_path):
     for argv, needle in (
-        (["policy=hold", "episods=3"], "unknown argument 'episods'"),
+        (["policy=hold", "episods=3"], "episods"),
         (["policy=hold", "episodes=0"], "episodes"),
         (["policy=greedy"], "policy"),
         ([], "give either checkpoint"),
         (["policy=hold", "greedy=maybe"], "greedy"),
-        (["policy=hold", "env.aircraft_typo=3", "episodes=1", f"out={tmp_path}"], "unknown field"),
+        (["policy=hold", "env.aircraft_typo=3", "episodes=1", f"out={tmp_path}"], "aircraft_typo"),
+        (["checkpoint"], "checkpoint"),
         ([f"checkpoint={tmp_path / 'nope.pt'}"], "no such file"),
     ):
         rc, _, err = _run(argv, capsys)
         assert rc == 2, argv
         assert err.strip().splitlines()[-1].startswith("error: ") and needle in err, (argv, err)
         assert "Traceback" not in err and "evaluating" not in err, (argv, err)  # fails before any work
-    with pytest.raises(ConfigError):
-        parse_args(["checkpoint"])
 
 
 def test_corrupt_checkpoint_exit_code(tmp_path):

@@ -6,10 +6,10 @@ that pair; a policy that learns to split their speeds saves it. PPO first falls 
 (scores near 0 around iteration 30-50 here) and escapes it by iteration ~70; 120 iterations leave margin.
 """
 
-from atc_torchrl.evaluation.evaluate import evaluate_policy, policy_from_payload
-from atc_torchrl.evaluation.rollout import ConstantPolicy
-from atc_torchrl.training.checkpoint import load_checkpoint
-from atc_torchrl.training.loop import train
+from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
+from atc_torchrl.evaluation.evaluate import evaluate_policy
+from atc_torchrl.evaluation.rollout import ConstantPolicy, LogitsPolicy
+from atc_torchrl.training.trainer import train
 from tests.test_training import ROOT, config
 
 CASE = [
@@ -22,7 +22,7 @@ CASE = [
 def test_ppo_beats_always_hold_on_a_small_crossing(tmp_path):
     cfg = config(*CASE, "train.iterations=120", "train.episodes=null")
     train(cfg, tmp_path)
-    policy, _ = policy_from_payload(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")
+    policy = LogitsPolicy(network_from_checkpoint(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")[0])
     env_cfg = dict(cfg["env"], compile=False)
     trained, _ = evaluate_policy(policy, env_cfg, episodes=64, num_envs=32, seed=1, progress=False)
     hold, _ = evaluate_policy(ConstantPolicy(1), env_cfg, episodes=64, num_envs=32, seed=1, progress=False)

@@ -11,8 +11,8 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from atc_torchrl.errors import ConfigError
-from atc_torchrl.training.checkpoint import load_checkpoint
-from atc_torchrl.training.loop import train
+from atc_torchrl.checkpoint import load_checkpoint
+from atc_torchrl.training.trainer import train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [

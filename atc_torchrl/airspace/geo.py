@@ -1,6 +1,6 @@
 """Spherical-earth helpers in nautical miles (numpy, vectorised, broadcasting).
 
-Sphere of radius 6371 km = 3440.065 nm. The reference route lengths (shared/reference/case_studies.md)
+Sphere of radius 6371 km = 3440.065 nm. The reference route lengths (docs/reference/case_studies.md)
 fit this sphere to their rounding (e.g. B's R0: 111.469 nm -> 111.5), whereas BlueSky's WGS84-radius
 convention (rwgs84 at the mean latitude) gives 111.434 nm -> 111.4, so the plain sphere is used.
 

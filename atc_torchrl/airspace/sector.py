@@ -11,7 +11,8 @@ Sector files are YAML (see cases/A.yaml):
 
 Routes are flown as straight lines between waypoints in the local frame (x east, y north, nm), so lengths and
 crossings are computed there. Collinear overlapping segments (two routes sharing a stretch) have no single
-crossing point and are not reported as crossings.
+crossing point and are not reported as crossings; loading warns (SectorWarning) about routes that are
+identical or run nearly collinear, closer than the separation minimum, over a stretch.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -36,6 +38,16 @@ _TOP_KEYS = ("name", "description", "flight_level", "center", "routes")
 _ROUTE_KEYS = ("name", "waypoints")
 _EPS_T = 1e-9  # tolerance on segment parameters, so a crossing exactly at a vertex is not lost
 _DEDUP_NM = 1e-6  # ... and the same vertex crossing found on two adjacent segments is kept once
+# Two legs overlap where they are within _OVERLAP_DEG of parallel (either way) and closer than _OVERLAP_NM:
+# there a crossing point is no single place (0.1 nm of lateral offset moves it > 1 nm along the routes)
+# and aircraft on the two legs side by side are already in loss of separation (the 3 nm minimum).
+_OVERLAP_NM = 3.0
+_OVERLAP_DEG = 5.0
+_OVERLAP_MIN_NM = 1.0  # shorter shared stretches are not reported
+
+
+class SectorWarning(UserWarning):
+    """A sector file that loads but is probably not what its author meant (e.g. two overlapping routes)."""
 
 
 @dataclass(frozen=True)
@@ -175,6 +187,7 @@ def _build(d, source):
         xys.append(xy)
         cums.append(np.concatenate([[0.0], np.cumsum(seg)]))
 
+    _warn_overlaps(source, names, lls, xys, cums)
     crossings = []
     for a in range(len(xys)):
         for b in range(a + 1, len(xys)):
@@ -215,6 +228,76 @@ def _polyline_crossings(pa, cum_a, pb, cum_b):
         ang = math.degrees(math.atan2(abs(_cross2(r[i], w[j])), float(r[i] @ w[j])))
         out.append((float(s_a), float(s_b), float(x), float(y), ang))
     return sorted(out)
+
+
+def _linear_range(f0, f1, lo, hi):
+    """Elementwise [u_lo, u_hi] of the u where lo <= f0 + u (f1 - f0) <= hi (empty: u_lo >= u_hi)."""
+    df = f1 - f0
+    flat = np.abs(df) < 1e-12
+    u1, u2 = (lo - f0) / np.where(flat, 1.0, df), (hi - f0) / np.where(flat, 1.0, df)
+    inside = (f0 >= lo) & (f0 <= hi)
+    return (np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(u1, u2)),
+            np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(u1, u2)))
+
+
+def _polyline_overlaps(pa, cum_a, pb, cum_b):
+    """Stretches where a leg of pb runs within _OVERLAP_NM of a leg of pa and within _OVERLAP_DEG of parallel.
+
+    Returns [(s_b0, s_b1, s_a0, s_a1, same_way)], one per overlapping leg pair: distances along each route
+    from its start, nm (s_a0 > s_a1 where the routes run opposite ways).
+    """
+    la, lb = np.diff(cum_a), np.diff(cum_b)  # [Na], [Nb] leg lengths, nm
+    ra = (pa[1:] - pa[:-1]) / la[:, None]  # unit directions of pa's legs, and their left normals
+    na = np.stack([-ra[:, 1], ra[:, 0]], axis=-1)
+    cos = ra @ ((pb[1:] - pb[:-1]) / lb[:, None]).T  # [Na, Nb]
+    q0, q1 = pb[None, :-1] - pa[:-1, None], pb[None, 1:] - pa[:-1, None]  # pb's leg ends from pa's leg start
+    # [Na, Nb] each: pb's leg ends in the frame of pa's leg (along it from its start, and to its left), nm
+    along0, along1 = np.einsum("ijk,ik->ij", q0, ra), np.einsum("ijk,ik->ij", q1, ra)
+    side0, side1 = np.einsum("ijk,ik->ij", q0, na), np.einsum("ijk,ik->ij", q1, na)
+    # u in [0, 1] along pb's leg: its point must project inside pa's leg and lie within the lateral band
+    a_lo, a_hi = _linear_range(along0, along1, 0.0, la[:, None])
+    h_lo, h_hi = _linear_range(side0, side1, -_OVERLAP_NM, _OVERLAP_NM)
+    u_lo, u_hi = np.maximum(np.maximum(a_lo, h_lo), 0.0), np.minimum(np.minimum(a_hi, h_hi), 1.0)
+    ok = (np.abs(cos) >= math.cos(math.radians(_OVERLAP_DEG))) & (u_hi > u_lo)
+    out = []
+    for i, j in zip(*np.nonzero(ok)):
+        u = np.array([u_lo[i, j], u_hi[i, j]])
+        s_a = cum_a[i] + np.clip(along0[i, j] + u * (along1[i, j] - along0[i, j]), 0.0, la[i])
+        s_b = cum_b[j] + u * lb[j]
+        out.append((float(s_b[0]), float(s_b[1]), float(s_a[0]), float(s_a[1]), bool(cos[i, j] > 0)))
+    return out
+
+
+def _warn_overlaps(source, names, lls, xys, cums):
+    """SectorWarning for each pair of routes that are identical or share a stretch (see _OVERLAP_NM)."""
+    fix = (f"merge them into one route, or separate them (at least {_OVERLAP_NM:g} nm apart, or crossing at more "
+           f"than {_OVERLAP_DEG:g} deg)")
+    for a in range(len(xys)):
+        for b in range(a + 1, len(xys)):
+            pair = f"sector {source}: routes {names[a]!r} and {names[b]!r}"
+            same, reverse = np.array_equal(lls[a], lls[b]), np.array_equal(lls[a], lls[b][::-1])
+            if same or reverse:
+                how = "identical" if same else "the same path flown the other way"
+                warnings.warn(f"{pair} are {how}: crossings between them are ill-defined; {fix}",
+                              SectorWarning, stacklevel=4)  # 4: the caller of load_sector / Sector.from_dict
+                continue
+            found = sorted(_polyline_overlaps(xys[a], cums[a], xys[b], cums[b]))
+            if not found:
+                continue
+            shared, end = 0.0, -math.inf  # merged length along route b (adjacent legs may cover one stretch twice)
+            for b0, b1, *_ in found:
+                shared += max(0.0, b1 - max(b0, end))
+                end = max(end, b1)
+            if shared < _OVERLAP_MIN_NM:
+                continue
+            s_a = [s for f in found for s in f[2:4]]
+            ways = {f[4] for f in found}
+            way = "both ways" if len(ways) == 2 else "the same way" if True in ways else "opposite ways"
+            warnings.warn(
+                f"{pair} overlap for {shared:.1f} nm ({names[a]} from {min(s_a):.1f} to {max(s_a):.1f} nm and "
+                f"{names[b]} from {found[0][0]:.1f} to {end:.1f} nm from their starts, flown {way}): nearly collinear, "
+                f"within {_OVERLAP_DEG:g} deg and {_OVERLAP_NM:g} nm of each other, so their crossings are "
+                f"ill-defined; {fix}", SectorWarning, stacklevel=4)
 
 
 # ---------------------------------------------------------------- loading

@@ -2,7 +2,8 @@
 
 Slot k of an episode holds the k-th aircraft to enter (in arrival order) for the whole episode, so a slot
 never holds two aircraft and the per-slot time series is one aircraft's trajectory (GAE per slot).
-Keys and shapes follow the contract of shared/DESIGN.md.
+Keys and shapes follow docs/reference/contracts.md. The physics is a `Simulator` (atc_torchrl/sim/base.py)
+chosen by env.simulator; everything else (scenario, observation, reward, LOS, statistics) is this class.
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ from atc_torchrl.envs import features as F
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.envs.observation import encode, qualify
 from atc_torchrl.envs.separation import FAR, closest_approach, separation_reward
+from atc_torchrl.envs.simulators import make_simulator
+from atc_torchrl.errors import ConfigError, SimulatorError, report_failure
+from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import make_dynamics
 from atc_torchrl.sim.scenario import arrival_gap_steps, draw_arrivals
-from atc_torchrl.sim.scenario_file import aircraft_ids
-from atc_torchrl.sim.vector import HOLD, VectorKinematics
 
 STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps")
 
@@ -32,22 +34,25 @@ class ATCEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, cfg: EnvConfig, num_envs: int = 1, seed: int = 0, device="cpu", backend=None):
+    def __init__(self, cfg: EnvConfig, num_envs: int = 1, seed: int = 0, device="cpu", sim=None):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.cfg = cfg
         self.sectors = SectorSet(resolve_case(cfg.case)).to(self.device)
         self.dynamics = make_dynamics(cfg.performance, **cfg.dynamics)
-        self.backend = backend or VectorKinematics(self.dynamics, cfg.step_s)
+        self.sim = sim or make_simulator(cfg, self.sectors, self.dynamics, num_envs)
         self.gap_min, self.gap_max = arrival_gap_steps(cfg.arrival_min_s, cfg.arrival_max_s, cfg.step_s)
         self.num_envs, self.m, self.k = num_envs, cfg.aircraft, cfg.max_intruders
-        self.acids = aircraft_ids(cfg.aircraft)  # slot k's callsign in BlueSky and in exported scenarios
+        self.episodes_started = 0  # with the env seed, names an episode to replay (failure messages)
         # Every aircraft flies at >= the envelope's minimum speed, so an episode ends within this many steps.
         longest = float(self.sectors.length.max())
         self.max_steps = self.gap_max * cfg.aircraft + math.ceil(longest * 3600 / self.dynamics.tas_min / cfg.step_s) + 2
         self._make_specs()
         self.state = self._empty_state()
         self._obs = None  # the last observation, returned by resets that touch no episode
-        wrap = (lambda f: torch.compile(f, dynamic=False)) if cfg.compile else (lambda f: f)
+        self._restored = False  # load_state_dict: the next full reset continues the restored episodes
+        # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode
+        compile_ = self.sim.compilable and (cfg.compile is True or (cfg.compile == "auto" and num_envs >= 16))
+        wrap = (lambda f: torch.compile(f, dynamic=False)) if compile_ else (lambda f: f)
         self._motion = wrap(self._motion_eager)
         self._qualify = wrap(qualify)
         self._encode = wrap(encode)
@@ -70,7 +75,8 @@ class ATCEnv(EnvBase):
             device=dev,
         )
         stats = Composite(
-            {key: Unbounded((e,), dtype=torch.int64, device=dev) for key in STAT_KEYS}, shape=(e,), device=dev
+            {key: Unbounded((e,), dtype=torch.int64, device=dev) for key in STAT_KEYS + self.sim.stat_keys},
+            shape=(e,), device=dev,
         )
         self.observation_spec = Composite(agents=agents, stats=stats, shape=(e,), device=dev)
         self.action_spec = Composite(
@@ -123,8 +129,48 @@ class ATCEnv(EnvBase):
         return self.state["entered"] & ~self.state["left"]
 
     def _set_seed(self, seed: int | None):
+        self.seed_value = int(seed or 0)
         self.rng = torch.Generator(device=self.device)
-        self.rng.manual_seed(int(seed or 0))
+        self.rng.manual_seed(self.seed_value)
+
+    # ----- resume: the episodes in flight, as tensors ---------------------------------------------------
+    def state_dict(self) -> dict | None:
+        """The traffic state, the last observation and the scenario generator; None when the simulator keeps
+        state of its own (BlueSky): a resumed run then starts fresh episodes."""
+        if not self.sim.restorable or self._obs is None:
+            return None
+        return {"state": self.state.to_dict(), "obs": self._obs.to_dict(), "rng": self.rng.get_state(),
+                "episodes_started": self.episodes_started}
+
+    def load_state_dict(self, saved: dict) -> TensorDict:
+        """Continue the episodes of `state_dict()`; -> the current observation. A state of another shape
+        (other aircraft count, episodes per process or intruder cap) is a ConfigError naming the fix."""
+        state = TensorDict(saved["state"], batch_size=self.batch_size, device=self.device)
+        obs = TensorDict(saved["obs"], device=self.device).auto_batch_size_(batch_dims=2)
+        want = self._empty_state()
+        bad = [k for k in want.keys() if k not in state.keys() or state[k].shape != want[k].shape]
+        if bad or obs.get(("agents", "intruders")).shape != self.observation_spec["agents", "intruders"].shape:
+            raise ConfigError(
+                f"the saved episodes do not fit this environment ({bad[:3] or 'intruder slots'} differ): "
+                "resume with the env config the checkpoint was written with, or start a new run with init_from="
+            )
+        self.state = state
+        obs.batch_size = self.batch_size
+        self._obs = obs
+        self.rng.set_state(saved["rng"])
+        self.episodes_started = int(saved.get("episodes_started", 0))
+        self._restored = True  # a collector's reset() now picks these episodes up instead of new ones
+        return obs
+
+    # ----- failures name the episode -----------------------------------------------------------------------
+    def _failure(self, exc: Exception) -> SimulatorError:
+        """One message that names what to replay (episode, env seed, case, sector, step) and the cause."""
+        t = int(self.state["t"].max())
+        where = getattr(self.sim, "describe", lambda: "")()
+        msg = (f"{self.sim.name} simulator failed in episode {self.episodes_started - 1} (env seed {self.seed_value}, "
+               f"case {self.cfg.case}{', ' + where if where else ''}, step {t}): {type(exc).__name__}: {exc}")
+        report_failure(msg)  # in a collector worker: the learner reads it and raises it (no hang, no guessing)
+        return SimulatorError(msg)
 
     def _new_episodes(self, n: int) -> TensorDict:
         st = self._empty_state()[:n].clone()
@@ -141,29 +187,48 @@ class ATCEnv(EnvBase):
 
     # ----- TorchRL hooks -----------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        try:
+            return self._reset_episodes(tensordict)
+        except ConfigError:
+            raise
+        except Exception as exc:
+            raise self._failure(exc) from exc
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return self._step_episodes(tensordict)
+        except ConfigError:
+            raise
+        except Exception as exc:
+            raise self._failure(exc) from exc
+
+    def _reset_episodes(self, tensordict):
         reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None and self._restored:
+            self._restored = False
+            return self._obs
         if reset is None or self._obs is None:
             self.state = self._new_episodes(self.num_envs)
-            self._begin_episodes(None)
+            self.episodes_started += self.num_envs
+            self.sim.start(self.state, None)
         else:
             idx = reset.reshape(self.num_envs).nonzero().squeeze(-1)
             if idx.numel() == 0:  # torchrl asks after any per-agent done; no episode to restart
                 return self._obs
             self.state[idx] = self._new_episodes(idx.numel())
-            self._begin_episodes(idx)
+            self.episodes_started += idx.numel()
+            self.sim.start(self.state, idx)
         # Restarted episodes have nothing left and are not done; the others keep their flags.
         not_done = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         self._obs = self._observe(not_done, count_overflow=self.state["t"] == 0)
         return self._obs
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _step_episodes(self, tensordict):
         cfg, st = self.cfg, self.state
         action = tensordict.get(("agents", "action"))
         active = self.active
         activef = active.to(torch.float32)
-        s1, v1, acc1, p1, d_close, los_pairs = self._motion(
-            st["s"], st["v"], st["route"], st["pos"], action, activef, st["los_pairs"]
-        )
+        s1, v1, acc1, p1, d_close, los_pairs = self._motion(st, action, activef)
         if cfg.los_mode == "instant_relevant":  # authors: the selected intruders at the decision instant only
             q, dist, _, _, _ = self._qualify(self.sectors, st["route"], s1, p1, activef, cfg.selection)
             d_sel = torch.where(q > 0, dist, FAR)
@@ -190,7 +255,7 @@ class ATCEnv(EnvBase):
         st["entered"] |= entering
         start = self.sectors.locate(st["route"], torch.zeros_like(s1))
         st["pos"] = torch.where(entering.unsqueeze(-1), start, st["pos"])
-        self._sync(left_now, entering)
+        self.sim.update(st, left_now, entering)
         episode_done = (st["entered"] & st["left"]).all(-1, keepdim=True)
         truncated = (st["t"] >= self.max_steps).unsqueeze(-1) & ~episode_done  # a safety net; never reached
         out = self._observe(episode_done | truncated, truncated)
@@ -198,24 +263,16 @@ class ATCEnv(EnvBase):
         self._obs = out.exclude(("agents", "reward"))
         return out
 
-    def _motion_eager(self, s, v, route, pos, action, activef, los_pairs):
-        """Kinematics over one step, every pair's closest approach during it, the distinct LOS pairs."""
-        s1, v1, acc1 = self.backend.advance(s, v, action, activef > 0)
-        p1 = self.sectors.locate(route, s1)
-        return (s1, v1, acc1, p1) + self._separation(pos, p1, activef, los_pairs)
+    def _motion_eager(self, st, action, activef):
+        """The simulator flies one step; every pair's closest approach during it, the distinct LOS pairs."""
+        s1, v1, acc1, p1 = self.sim.advance(st, action, activef > 0)
+        return (s1, v1, acc1, p1) + self._separation(st["pos"], p1, activef, st["los_pairs"])
 
     def _separation(self, p0, p1, activef, los_pairs):
         """Each aircraft's closest distance to any other over the step, and the distinct LOS pairs so far."""
         dpair = closest_approach(p0, p1, activef)
         under = (dpair < self.cfg.los_nm).to(dpair.dtype).triu(1)
         return dpair.amin(-1), torch.maximum(los_pairs, under)
-
-    # Backend hooks: the fast simulator is the state itself; BlueSky (envs/bluesky_env.py) mirrors the events.
-    def _begin_episodes(self, idx: torch.Tensor | None):
-        """Episodes `idx` (None: all) were just drawn into the state."""
-
-    def _sync(self, left_now: torch.Tensor, entering: torch.Tensor):
-        """After a step: aircraft that left the sector, aircraft that enter it now."""
 
     def _observe(self, episode_done, truncated=None, count_overflow=True) -> TensorDict:
         """The observation, done flags and statistics of the current state (fresh tensors, never views)."""
@@ -233,6 +290,7 @@ class ATCEnv(EnvBase):
         st["intruder_overflow"] += (count - self.k).clamp(min=0).sum(-1).long() * count_overflow
         e, m = self.num_envs, self.m
         stats = TensorDict(
+            **{k: v.to(self.device) for k, v in self.sim.stats().items()},
             score=st["success"].sum(-1),
             los_aircraft=st["los"].sum(-1),
             los_pairs=st["los_pairs"].sum((-1, -2)).long(),
@@ -273,22 +331,16 @@ def make_env(
     case: str = "A",
     num_envs: int = 1,
     aircraft: int = 30,
-    backend: str = "vector",
+    simulator: str = "vector",
     seed: int = 0,
     device="cpu",
     **overrides,
 ) -> ATCEnv:
-    """The environment of the contract (shared/DESIGN.md); `overrides` are EnvConfig fields.
+    """The environment of the contract (docs/reference/contracts.md); `overrides` are EnvConfig fields.
 
-    backend: "vector" (fast, batched) or "bluesky" (BlueSky flies the traffic; num_envs must be 1).
+    simulator: "vector" (fast, batched) or "bluesky" (BlueSky flies the traffic; num_envs must be 1).
     """
-    from atc_torchrl.errors import ConfigError
-
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ConfigError(f"num_envs = {num_envs!r}: must be a positive integer")
-    cfg = EnvConfig.from_dict({"case": case, "aircraft": aircraft, "backend": backend, **overrides})
-    if cfg.backend == "bluesky":
-        from atc_torchrl.envs.bluesky_env import BlueSkyEnv
-
-        return BlueSkyEnv(cfg, num_envs=num_envs, seed=seed, device=device)
+    cfg = EnvConfig.from_dict({"case": case, "aircraft": aircraft, "simulator": simulator, **overrides})
     return ATCEnv(cfg, num_envs=num_envs, seed=seed, device=device)

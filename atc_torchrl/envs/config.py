@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Dict, Optional
 
 from atc_torchrl.errors import ConfigError
 
-BACKENDS = ("vector", "bluesky")
+SIMULATORS = ("vector", "bluesky")  # atc_torchrl/envs/simulators.py
 LOS_MODES = ("continuous", "instant_relevant")
 ON_LOS = ("remove", "continue")
 
 
-@dataclass(frozen=True)
+@dataclass
 class RewardConfig:
     """R(s) + R(a) of the paper; d normalised by `radius_nm` as in the authors' code (case_studies.md)."""
 
@@ -22,7 +23,7 @@ class RewardConfig:
     radius_nm: float = 10.0
 
 
-@dataclass(frozen=True)
+@dataclass
 class SelectionConfig:
     """Which aircraft enter an ownship's intruder set.
 
@@ -33,22 +34,22 @@ class SelectionConfig:
     """
 
     radius_nm: float = 10.0
-    same_route_max: int | None = None
-    range_nm: float | None = None
+    same_route_max: Optional[int] = None
+    range_nm: Optional[float] = None
 
 
-@dataclass(frozen=True)
+@dataclass
 class BlueSkyConfig:
     """The BlueSky backend (backend: bluesky)."""
 
     dt_s: float = 1.0  # BlueSky's integration step (s); 12 s decisions take step_s / dt_s of them. Its CD
     # checks every second. The authors ran 12 s (coarser: speed changes integrate with ~36 m error a step).
-    workdir: str | None = None  # settings and navdata cache; null: $ATC_BLUESKY_WORKDIR or ~/.cache/atc_torchrl
+    workdir: Optional[str] = None  # settings and navdata cache; null: $ATC_BLUESKY_WORKDIR or ~/.cache/atc_torchrl
 
 
-@dataclass(frozen=True)
+@dataclass
 class EnvConfig:
-    backend: str = "vector"  # vector: the fast batched simulator; bluesky: BlueSky flies it (one episode a process)
+    simulator: str = "vector"  # vector: the fast batched simulator; bluesky: BlueSky flies it (one episode a process)
     case: str = "A"  # A, B, C, D (one of A/B/C per episode) or a path to a sector YAML file
     aircraft: int = 30  # aircraft per episode (the paper: 30; the scaling study 10..100)
     step_s: float = 12.0  # decision interval (s)
@@ -62,10 +63,11 @@ class EnvConfig:
     on_los: str = "remove"  # remove: the aircraft leaves as a failure (authors); continue: it flies on
     max_intruders: int = 20  # K: intruder slots per ownship; the closest K are kept, overflow is counted
     performance: str = "legacy"  # legacy (authors) or openap: see atc_torchrl/sim/dynamics.py
-    dynamics: dict = field(default_factory=dict)  # overrides of the performance model's constants
+    dynamics: Dict[str, float] = field(default_factory=dict)  # overrides of the performance model's constants
     # torch.compile the pairwise hot path (fuses ~100 elementwise ops into a few kernels; ~10x at E=1024).
     # Costs a one-time compile per process and shape (seconds, cached on disk); worth it for long runs.
-    compile: bool = False
+    # auto: when a process runs >= 16 episodes side by side.
+    compile: Any = "auto"
     reward: RewardConfig = field(default_factory=RewardConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     bluesky: BlueSkyConfig = field(default_factory=BlueSkyConfig)
@@ -90,10 +92,10 @@ class EnvConfig:
 
         if self.performance not in PERFORMANCE_MODELS:
             raise ConfigError(f"env.performance = {self.performance!r}: choose one of {sorted(PERFORMANCE_MODELS)}")
-        if not isinstance(self.compile, bool):
-            raise ConfigError(f"env.compile = {self.compile!r}: must be true or false")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"env.backend = {self.backend!r}: choose one of {BACKENDS}")
+        if self.compile not in (True, False, "auto"):
+            raise ConfigError(f"env.compile = {self.compile!r}: must be true, false or auto")
+        if self.simulator not in SIMULATORS:
+            raise ConfigError(f"env.simulator = {self.simulator!r}: choose one of {SIMULATORS}")
         bdt = self.bluesky.dt_s
         if not (isinstance(bdt, (int, float)) and 0 < bdt <= self.step_s and abs(self.step_s / bdt - round(self.step_s / bdt)) < 1e-9):
             raise ConfigError(f"env.bluesky.dt_s = {bdt!r}: must divide env.step_s ({self.step_s} s), e.g. 1 or 12")

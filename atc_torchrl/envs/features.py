@@ -2,7 +2,7 @@
 
 The authors normalised by per-case constants (longest route, route count), which makes the same feature
 mean different things in different sectors (case D, transfer, user sectors). We use fixed constants for
-every sector instead (shared/reference/case_studies.md).
+every sector instead (docs/reference/case_studies.md).
 """
 
 # Ownship features, ("agents", "observation")[..., i]

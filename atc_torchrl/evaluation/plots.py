@@ -41,7 +41,7 @@ def learning_curve(scores, aircraft: int, out: str | Path, window: int = 150, co
 
 
 def main(argv=None):
-    from atc_torchrl.training.checkpoint import load_checkpoint
+    from atc_torchrl.checkpoint import load_checkpoint
     import yaml
 
     argv = sys.argv[1:] if argv is None else argv

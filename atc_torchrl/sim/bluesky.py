@@ -19,14 +19,22 @@ from pathlib import Path
 
 import numpy as np
 
-from atc_torchrl.errors import ConfigError
+import torch
+
+from atc_torchrl.airspace.geo import aeqd_forward
+from atc_torchrl.errors import ConfigError, SimulatorError
 from atc_torchrl.sim.dynamics import KT
-from atc_torchrl.sim.scenario_file import PERF_MODELS, setup_commands
+from atc_torchrl.sim.scenario_file import PERF_MODELS, Commands, setup_commands, slots_of
 
 INSTALL_HINT = 'BlueSky is not installed: pip install -e ".[bluesky]" (bluesky-simulator==1.1.1)'
 
 
-class BlueSkyError(RuntimeError):
+# Dynamics constants that are commands, not performance: the rest (rates, envelope) is BlueSky's own model.
+COMMANDED = ("altitude_ft", "cas_init_kt", "cas_decel_target_kt", "cas_accel_target_kt")
+REFEREE_KEYS = ("bluesky_los_pairs", "bluesky_los_aircraft")
+
+
+class BlueSkyError(SimulatorError):
     """BlueSky refused a command or lost an aircraft."""
 
 
@@ -72,16 +80,89 @@ def _bluesky(workdir: Path | None = None):
 
 
 class BlueSkySim:
-    """One episode's traffic in BlueSky: create, command, advance, read back, delete. Aircraft by id."""
+    """BlueSky flies the traffic (the `Simulator` protocol of sim/base.py), one episode per process.
 
-    def __init__(self, performance: str = "legacy", sub_dt: float = 1.0, cd_zone_nm: float = 3.0, workdir=None):
+    Every decision step each active aircraft gets a SPD command (decelerate / accelerate: the target CAS;
+    hold: its current CAS, as in the authors' code); BlueSky flies step_s seconds with its own performance
+    model and LNAV, and the traffic is read back (position projected into the sector frame and onto the
+    route, TAS, acceleration). BlueSky's own conflict detection, with a zone of the env's los_nm, referees
+    the episode beside the project's count (stats "bluesky_los_pairs" / "bluesky_los_aircraft").
+    The Python loops over aircraft here are BlueSky's interface (one stack command per aircraft), not ours.
+    """
+
+    name, batched, compilable, restorable, stat_keys = "bluesky", False, False, False, REFEREE_KEYS
+    recording = True  # the log is what BlueSky was sent: always kept
+
+    def __init__(self, sectors=None, dynamics=None, step_s: float = 12.0, aircraft: int = 1, *,
+                 performance: str = "legacy", sub_dt: float = 1.0, cd_zone_nm: float = 3.0, workdir=None,
+                 num_envs: int = 1, dynamics_overrides=()):
+        if num_envs != 1:
+            raise ConfigError(
+                f"num_envs = {num_envs}: env.simulator = 'bluesky' flies one episode per process (BlueSky is one "
+                "simulator per process); use num_envs=1 and parallel worker processes (collector.workers)"
+            )
+        performance_fields = sorted(set(dynamics_overrides) - set(COMMANDED))
+        if performance_fields:
+            raise ConfigError(
+                f"env.dynamics overrides {performance_fields}: with env.simulator = 'bluesky' rates and envelope "
+                f"come from BlueSky's {performance} model; only {list(COMMANDED)} can be set"
+            )
         if performance not in PERF_MODELS:
             raise ConfigError(f"env.performance = {performance!r}: BlueSky offers {sorted(PERF_MODELS)}")
         self.bs = _bluesky(workdir)
         self.performance, self.sub_dt, self.cd_zone_nm = performance, float(sub_dt), float(cd_zone_nm)
+        self.sectors, self.step_s = sectors, float(step_s)
+        self.commands = Commands(sectors, dynamics, aircraft) if sectors is not None else None
         self.log: list[tuple[float, str]] = []  # (episode time s, command): the episode as a scenario
         self.referee_pairs: set[frozenset] = set()  # distinct pairs BlueSky's own CD saw in LOS
         self.t = 0.0
+        self.sector = sectors.sectors[0] if sectors is not None else None
+
+    # ----- the Simulator protocol ----------------------------------------------------------------------
+    def start(self, state, idx):
+        """E = 1: a new episode replaces the old one; BlueSky keeps running, only the traffic is cleared."""
+        self.sector = self.sectors.sectors[int(state["sector"][0])]
+        self.clear()
+        self._create(state, state["entered"])
+
+    def advance(self, state, action, active):
+        slots = slots_of(active)
+        ids = [self.commands.acids[k] for k in slots]
+        if ids:
+            cas_now = self.read(ids)["cas"].tolist()
+            self.run(self.commands.advise(slots, action[0, slots].tolist(), cas_now))
+        self.fly(self.step_s)
+        s, v, pos = state["s"], state["v"], state["pos"]
+        s1, v1, acc1, p1 = s.clone(), v.clone(), torch.zeros_like(v), pos.clone()
+        if ids:
+            r = self.read(ids)
+            xy = torch.as_tensor(aeqd_forward(r["lat"], r["lon"], self.sector.center), dtype=torch.float32)
+            s1[0, slots] = self.sectors.project(state["route"][0, slots], xy)
+            v1[0, slots] = torch.as_tensor(r["tas"], dtype=torch.float32)
+            acc1[0, slots] = torch.as_tensor(r["acc"], dtype=torch.float32)
+            p1[0, slots] = xy
+        return s1, v1, acc1, p1
+
+    def update(self, state, left, entering):
+        gone = slots_of(left)
+        if gone:
+            self.run(self.commands.delete(gone))
+        self._create(state, entering)
+
+    def stats(self):
+        pairs = self.referee_pairs
+        return {"bluesky_los_pairs": torch.tensor([len(pairs)]),
+                "bluesky_los_aircraft": torch.tensor([len(set().union(*pairs))])}
+
+    def describe(self) -> str:
+        return f"sector {self.sector.name}" if self.sector is not None else ""
+
+    def _create(self, state, slots_mask):
+        cmds = self.commands.create(state, slots_of(slots_mask))
+        if cmds:
+            self.run(cmds)
+
+    # ----- the BlueSky boundary ------------------------------------------------------------------------
 
     def run(self, commands: list[str], record: bool = True):
         """Send stack commands now; a refused one raises BlueSkyError with BlueSky's reply."""
@@ -118,7 +199,7 @@ class BlueSkySim:
                 "process): use one bluesky env per process, e.g. one per collector worker"
             )
 
-    def advance(self, seconds: float):
+    def fly(self, seconds: float):
         """Fly `seconds` of simulated time in BlueSky steps of sub_dt; collect the LOS pairs its CD reports."""
         bs = self.bs
         self._check_owner()

@@ -1,7 +1,7 @@
 """A320 speed dynamics at a fixed flight level: the constants and the CAS <-> TAS conversion.
 
 Every constant is configuration. The defaults are BlueSky's legacy performance model, which the authors ran;
-the figures come from shared/reference/case_studies.md ("Measured in bluesky-simulator 1.1.1 at FL250").
+the figures come from docs/reference/case_studies.md ("Measured in bluesky-simulator 1.1.1 at FL250").
 Speeds in the state are TAS (kt); commands are CAS (kt), as in BlueSky.
 """
 

@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 from atc_torchrl.airspace.geo import initial_bearing_deg
-from atc_torchrl.sim.vector import ACCELERATE, DECELERATE
+from atc_torchrl.sim.base import ACCELERATE, DECELERATE
 
 
 PERF_MODELS = {"legacy": "LEGACY", "openap": "OPENAP"}  # our name -> BlueSky's PERFBASE implementation
@@ -65,26 +65,36 @@ def write_scn(path, log: list[tuple[float, str]], header: str = "") -> Path:
     return path
 
 
-# ----- an environment's events as commands (both backends; env is an ATCEnv with num_envs = 1) -----------
-def creation(env, slots) -> list[str]:
-    """The entering aircraft of these slots, at their route starts at the initial speed."""
-    cmds, d = [], env.dynamics
-    sector = env.sectors.sectors[int(env.state["sector"][0])]
-    for k in slots:
-        latlon = sector.waypoints_latlon[int(env.sectors.route_local[env.state["route"][0, k]])]
-        cmds += create_commands(env.acids[k], latlon[:, 0], latlon[:, 1], d.altitude_ft, d.cas_init_kt)
-    return cmds
+# ----- a traffic state's events as commands (both simulators; one episode, E = 1) --------------------------
+class Commands:
+    """The commands of one episode's events, from the traffic state: what BlueSky is sent, and what the
+    fast simulator records, so that an episode from either replays in BlueSky."""
+
+    def __init__(self, sectors, dynamics, aircraft: int):
+        self.sectors, self.dynamics, self.acids = sectors, dynamics, aircraft_ids(aircraft)
+        d = dynamics
+        self._target = {DECELERATE: d.cas_decel_target_kt, ACCELERATE: d.cas_accel_target_kt}
+
+    def create(self, state, slots) -> list[str]:
+        """The entering aircraft of these slots, at their route starts at the initial speed."""
+        cmds, d = [], self.dynamics
+        sector = self.sectors.sectors[int(state["sector"][0])]
+        for k in slots:
+            latlon = sector.waypoints_latlon[int(self.sectors.route_local[state["route"][0, k]])]
+            cmds += create_commands(self.acids[k], latlon[:, 0], latlon[:, 1], d.altitude_ft, d.cas_init_kt)
+        return cmds
+
+    def advise(self, slots, actions, cas_now) -> list[str]:
+        """One SPD per active aircraft: decelerate / accelerate command their targets, hold its current CAS."""
+        return [speed_command(self.acids[k], self._target.get(a, c)) for k, a, c in zip(slots, actions, cas_now)]
+
+    def delete(self, slots) -> list[str]:
+        return [delete_command(self.acids[k]) for k in slots]
 
 
-def advisories(env, slots, actions, cas_now) -> list[str]:
-    """One SPD per active aircraft: decelerate / accelerate command their targets, hold its current CAS."""
-    d = env.dynamics
-    target = {DECELERATE: d.cas_decel_target_kt, ACCELERATE: d.cas_accel_target_kt}
-    return [speed_command(env.acids[k], target.get(a, c)) for k, a, c in zip(slots, actions, cas_now)]
-
-
-def departures(env, slots) -> list[str]:
-    return [delete_command(env.acids[k]) for k in slots]
+def slots_of(mask) -> list[int]:
+    """Slot indices where a [1, M] (or [M]) mask is True."""
+    return mask.reshape(-1).nonzero().squeeze(-1).tolist()
 
 
 def aircraft_ids(aircraft: int) -> list[str]:

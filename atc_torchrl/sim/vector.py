@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import torch
 
+from atc_torchrl.sim.base import ACCELERATE, DECELERATE, HOLD  # noqa: F401 (HOLD: re-exported)
 from atc_torchrl.sim.dynamics import KT, Dynamics
-
-DECELERATE, HOLD, ACCELERATE = 0, 1, 2
+from atc_torchrl.sim.scenario_file import Commands, setup_commands, slots_of
 
 
 class VectorKinematics:
@@ -63,3 +63,48 @@ class VectorKinematics:
             v = torch.where(need, v + acc * h, target)
             s = s + v * (h / 3600.0)
         return s, v, acc
+
+
+class VectorSim:
+    """The fast simulator (the `Simulator` protocol of sim/base.py): the state is the env's tensors.
+
+    Flying is `VectorKinematics` plus the position along the route; nothing else to keep in sync. While
+    `recording` (one episode, E = 1), the events are also written as the BlueSky commands that replay them.
+    """
+
+    name, batched, compilable, restorable, stat_keys = "vector", True, True, True, ()
+
+    def __init__(self, sectors, dynamics: Dynamics, step_s: float, aircraft: int, bluesky_dt_s: float = 1.0,
+                 los_nm: float = 3.0):
+        self.sectors, self.dynamics, self.step_s = sectors, dynamics, float(step_s)
+        self.kinematics = VectorKinematics(dynamics, step_s)
+        self.commands = Commands(sectors, dynamics, aircraft)
+        self._setup = setup_commands(dynamics.name, bluesky_dt_s, los_nm)
+        self.recording, self.log = False, []
+
+    def start(self, state, idx):
+        if self.recording:
+            self._check_one(state)
+            self.log = [(0.0, c) for c in self._setup + self.commands.create(state, slots_of(state["entered"]))]
+
+    def advance(self, state, action, active):
+        if self.recording:  # the advisories as commands, before flying: hold re-commands the current CAS
+            slots = slots_of(active)
+            t = float(state["t"][0]) * self.step_s
+            cas = [self.dynamics.cas(v) for v in state["v"][0, slots].tolist()]
+            self.log += [(t, c) for c in self.commands.advise(slots, action[0, slots].tolist(), cas)]
+        s1, v1, acc1 = self.kinematics.advance(state["s"], state["v"], action, active)
+        return s1, v1, acc1, self.sectors.locate(state["route"], s1)
+
+    def update(self, state, left, entering):
+        if self.recording:
+            t = float(state["t"][0]) * self.step_s
+            self.log += [(t, c) for c in self.commands.delete(slots_of(left)) + self.commands.create(state, slots_of(entering))]
+
+    def stats(self):
+        return {}
+
+    @staticmethod
+    def _check_one(state):
+        if state.batch_size[0] != 1:
+            raise ValueError("recording commands needs an environment with num_envs = 1")

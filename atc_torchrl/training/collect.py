@@ -3,29 +3,46 @@ batched environment of E episodes."""
 
 from __future__ import annotations
 
-import functools
 import os
+import signal
+from dataclasses import asdict
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 
 from atc_torchrl.envs import make_env
+from atc_torchrl.errors import WorkerFailure
 from atc_torchrl.utils.seeding import derive_seed
 
 
-def env_factory(env_cfg: dict, num_envs: int, seed: int, device="cpu"):
-    """A picklable constructor (worker processes are spawned)."""
-    return functools.partial(make_env, num_envs=num_envs, seed=seed, device=device, **env_cfg)
+class EnvMaker:
+    """A picklable constructor of one process's environment (worker processes are spawned).
+
+    In a worker it also seeds that process's torch RNG, which the policy's action sampling draws from, from
+    the run seed and the worker index: runs with worker processes are reproducible. Workers ignore SIGINT:
+    Ctrl-C reaches the whole process group, and the learner decides how the run ends (a final checkpoint).
+    """
+
+    def __init__(self, env_cfg: dict, num_envs: int, seed: int, worker: int | None = None, device="cpu"):
+        self.env_cfg, self.num_envs, self.seed, self.worker, self.device = env_cfg, num_envs, seed, worker, device
+
+    def __call__(self):
+        if self.worker is not None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            torch.manual_seed(derive_seed(self.seed, f"train/{self.worker}/actions"))
+        env_seed = derive_seed(self.seed, f"train/{self.worker or 0}")
+        return make_env(num_envs=self.num_envs, seed=env_seed, device=self.device, **self.env_cfg)
 
 
-def make_collector(env_cfg: dict, policy, workers: int, envs_per_worker: int, steps: int, seed: int, env=None):
-    """frames per batch = workers x envs x steps; the batch comes back as [workers * envs, steps]."""
+def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: int, seed: int):
+    """-> (collector, the in-process env or None). A batch comes back as [workers * envs, steps]."""
+    env_cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
     if workers == 0:
-        env = env or env_factory(env_cfg, envs_per_worker, derive_seed(seed, "train/0"))()
+        env = EnvMaker(env_cfg, envs_per_worker, seed)()
         return Collector(
             env, policy, frames_per_batch=envs_per_worker * steps, total_frames=-1, auto_register_policy_transforms=False
         ), env
-    makers = [env_factory(env_cfg, envs_per_worker, derive_seed(seed, f"train/{w}")) for w in range(workers)]
+    makers = [EnvMaker(env_cfg, envs_per_worker, seed, worker=w) for w in range(workers)]
     # Spawned workers wait for their first weights for WEIGHT_SYNC_TIMEOUT s (torchrl 0.14: 60 s; a second
     # constant, TORCHRL_WEIGHT_SYNC_TIMEOUT, 120 s); 30 workers importing torch on 2 cores take longer than
     # that to start. Workers read both when they import torchrl, after this process has set them.
@@ -38,3 +55,37 @@ def make_collector(env_cfg: dict, policy, workers: int, envs_per_worker: int, st
     )
     torch.set_num_threads(threads)  # MultiSyncCollector lowers the learner's thread count; set it back
     return collector, None
+
+
+def batches(collector, failure_file):
+    """The collector's batches; a failed worker is raised as WorkerFailure with one clear message: its own
+    (episode, seed, cause) when it left one, else which worker died and how (e.g. killed by the OOM killer)."""
+    it = iter(collector)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:
+            if failure_file is not None and failure_file.is_file() and failure_file.read_text().strip():
+                raise WorkerFailure(f"collection failed: {failure_file.read_text().strip()}") from exc
+            dead = dead_workers(collector)
+            if dead:
+                raise WorkerFailure(f"collection failed: {dead}") from exc
+            raise
+        yield batch
+
+
+def dead_workers(collector) -> str:
+    """A description of the worker processes that are no longer alive ("" if none, or no workers)."""
+    procs = getattr(collector, "procs", None) or []
+    gone = []
+    for w, p in enumerate(procs):
+        code = p.exitcode
+        if code is not None and code != 0:
+            how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
+            gone.append(f"worker {w} (pid {p.pid}) {how}")
+    if not gone:
+        return ""
+    hint = " (SIGKILL from outside: often the OOM killer; fewer workers or episodes per worker need less memory)"
+    return "; ".join(gone) + (hint if any("SIGKILL" in g for g in gone) else "")

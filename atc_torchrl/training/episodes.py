@@ -53,6 +53,11 @@ class EpisodeTracker:
         vals = self.stats[key][-n:] if n else []
         return sum(vals) / len(vals) if vals else float("nan")
 
+    def mean_steps(self, last: int = 50) -> float:
+        """Mean length (decision steps) of the last episodes; inf before any."""
+        steps = self.stats["steps"][-last:]
+        return sum(steps) / len(steps) if steps else float("inf")
+
     def state_dict(self) -> dict:
         return {
             "stats": {k: torch.tensor(v, dtype=torch.long) for k, v in self.stats.items()},

@@ -18,7 +18,8 @@ class MultiLogger:
     def log_scalars(self, metrics: dict, step: int):
         for lg in self.loggers:
             for k, v in metrics.items():
-                lg.log_scalar(k, float(v), step=step)
+                if v is not None:
+                    lg.log_scalar(k, float(v), step=step)
 
     def log_hparams(self, cfg: dict):
         for lg in self.loggers:
@@ -36,27 +37,26 @@ class MultiLogger:
                 exp.close()
 
 
-def make_loggers(cfg: dict, run_dir: Path, exp_name: str) -> MultiLogger:
+def make_loggers(cfg, run_dir: Path, exp_name: str) -> MultiLogger:
+    """cfg: LoggerConfig (atc_torchrl/config.py)."""
     loggers = [CSVLogger(exp_name, log_dir=str(run_dir / "csv"))]
-    wb = cfg.get("wandb", {})
-    if wb.get("enabled", True):
-        loggers.append(_wandb(wb, run_dir, exp_name))
-    if cfg.get("tensorboard", False):
+    if cfg.wandb.enabled and cfg.wandb.mode != "disabled":
+        loggers.append(_wandb(cfg.wandb, run_dir, exp_name))
+    if cfg.tensorboard:
         from torchrl.record.loggers import TensorboardLogger
 
         loggers.append(TensorboardLogger(exp_name, log_dir=str(run_dir / "tensorboard")))
     return MultiLogger([lg for lg in loggers if lg is not None])
 
 
-def _wandb(wb: dict, run_dir: Path, exp_name: str):
+def _wandb(wb, run_dir: Path, exp_name: str):
     from torchrl.record.loggers import WandbLogger
 
-    mode = wb.get("mode", "offline")
     os.environ.setdefault("WANDB_SILENT", "true")
-    kwargs = dict(exp_name=exp_name, save_dir=str(run_dir), project=wb.get("project", "atc-torchrl"))
-    if mode == "online":
+    kwargs = dict(exp_name=exp_name, save_dir=str(run_dir), project=wb.project)
+    if wb.mode == "online":
         try:
-            return WandbLogger(offline=False, **kwargs, settings={"init_timeout": wb.get("timeout_s", 30)})
+            return WandbLogger(offline=False, **kwargs, settings={"init_timeout": wb.timeout_s})
         except Exception as exc:
             log.warning(
                 "W&B cannot reach its server (%s: %s). Logging offline instead; upload later with "

@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
+from atc_torchrl.errors import TrainingDiverged
 from atc_torchrl.models.policy import (
     ACTION_KEY, INTRUDER_MASK_KEY, INTRUDERS_KEY, LOG_PROB_KEY, MASK_KEY, OBS_KEY, VALUE_KEY,
 )
@@ -44,14 +45,20 @@ def add_advantages(batch: TensorDict, body, gamma: float, lmbda: float) -> Tenso
     """GAE over time for every aircraft slot with that slot's own done flags. batch: [E, T].
 
     V(s_t) is the value the policy wrote while collecting (same weights); V(s_{t+1}) is the next step's, and
-    one extra forward pass gives it for the last step. Where the slot's aircraft left (done) nothing is
-    bootstrapped, and at an episode's end every slot is done, so partial resets inside the batch are safe.
+    one extra forward pass gives it for the last step. Where the slot's aircraft left (terminated) nothing is
+    bootstrapped. A truncated episode (done, not terminated) bootstraps from its own final state: the next
+    step of the batch is already the next episode, so those entries get their own forward pass.
     """
     value = batch.get(VALUE_KEY)  # [E, T, M, 1]
-    last = batch.get("next")[:, -1].select(OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY, MASK_KEY).clone()
-    last_value = body(last).get(VALUE_KEY)
-    next_value = torch.cat([value[:, 1:], last_value.unsqueeze(1)], dim=1)
     nxt = batch.get("next")
+    keys = (OBS_KEY, INTRUDERS_KEY, INTRUDER_MASK_KEY, MASK_KEY)
+    last_value = body(nxt[:, -1].select(*keys).clone()).get(VALUE_KEY)
+    next_value = torch.cat([value[:, 1:], last_value.unsqueeze(1)], dim=1)
+    cut = nxt.get("truncated").squeeze(-1)[:, :-1]  # [E, T-1]: steps whose episode was truncated
+    if cut.any():
+        e, t = cut.nonzero(as_tuple=True)
+        own = body(nxt[e, t].select(*keys).clone()).get(VALUE_KEY)  # V of each truncated episode's last state
+        next_value[e, t] = own
     adv, target = generalized_advantage_estimate(
         gamma, lmbda, value, next_value,
         nxt.get(("agents", "reward")), nxt.get(("agents", "done")), nxt.get(("agents", "terminated")), time_dim=1,
@@ -70,12 +77,39 @@ def valid_entries(batch: TensorDict) -> TensorDict:
     return flat
 
 
-def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torch.Generator) -> dict:
+class FiniteGuard:
+    """Skips an optimiser step whose loss, gradient or resulting weights are not finite (the weights are put
+    back as they were), and stops the run after `limit` such steps in a row, with one clear line."""
+
+    def __init__(self, limit: int):
+        self.limit, self.in_row, self.skipped = limit, 0, 0
+
+    def ok(self, loss: torch.Tensor, grad_norm: torch.Tensor) -> bool:
+        return bool(torch.isfinite(loss)) and bool(torch.isfinite(grad_norm))
+
+    def bad(self, what: str, lr: float):
+        self.in_row += 1
+        self.skipped += 1
+        if self.in_row >= self.limit:
+            raise TrainingDiverged(
+                f"the update diverged: {self.in_row} optimiser steps in a row had a non-finite {what} (each was "
+                f"skipped); lower algo.lr (now {lr:g}) or algo.max_grad_norm; the last good checkpoint is kept"
+            )
+
+    def good(self):
+        self.in_row = 0
+
+
+def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torch.Generator,
+               guard: FiniteGuard | None = None) -> dict:
     """Epochs of shuffled minibatches over the flat valid entries; returns mean losses and diagnostics."""
     n = flat.batch_size[0]
     sums: dict[str, float] = {}
     count = 0
+    guard = guard or FiniteGuard(algo.max_bad_steps)
+    skipped_before = guard.skipped
     params = [p for g in optim.param_groups for p in g["params"]]
+    lr = optim.param_groups[0]["lr"]
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=bool(algo.bf16))
     for _ in range(algo.epochs):
         perm = torch.randperm(n, generator=generator)
@@ -88,12 +122,29 @@ def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torc
                 out = loss(td)
             total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
             optim.zero_grad(set_to_none=True)
+            if not bool(torch.isfinite(total.detach())):
+                guard.bad("loss", lr)
+                continue
             total.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
+            if not bool(torch.isfinite(grad_norm)):
+                optim.zero_grad(set_to_none=True)
+                guard.bad("gradient", lr)
+                continue
+            before = [p.detach().clone() for p in params]
             optim.step()
+            if not all(bool(torch.isfinite(p).all()) for p in params):  # a finite step can still overflow
+                with torch.no_grad():
+                    for p, b in zip(params, before):
+                        p.copy_(b)
+                guard.bad("weight after the step", lr)
+                continue
+            guard.good()
             for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
                 if key in out.keys():
                     sums[key] = sums.get(key, 0.0) + float(out[key].detach().float().mean())
             sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)
             count += 1
-    return {k: v / max(count, 1) for k, v in sums.items()}
+    out = {k: v / max(count, 1) for k, v in sums.items()}
+    out["skipped_steps"] = guard.skipped - skipped_before
+    return out

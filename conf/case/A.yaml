@@ -1,4 +1,4 @@
 # @package _global_
-# Case study A (shared/reference/case_studies.md); use as +case=A
+# Case study A (docs/reference/case_studies.md); use as +case=A
 env:
   case: A

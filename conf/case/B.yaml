@@ -1,4 +1,4 @@
 # @package _global_
-# Case study B (shared/reference/case_studies.md); use as +case=B
+# Case study B (docs/reference/case_studies.md); use as +case=B
 env:
   case: B

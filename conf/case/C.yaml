@@ -1,4 +1,4 @@
 # @package _global_
-# Case study C (shared/reference/case_studies.md); use as +case=C
+# Case study C (docs/reference/case_studies.md); use as +case=C
 env:
   case: C

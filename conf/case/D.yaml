@@ -1,4 +1,4 @@
 # @package _global_
-# Case study D (shared/reference/case_studies.md); use as +case=D
+# Case study D (docs/reference/case_studies.md); use as +case=D
 env:
   case: D

@@ -1,6 +1,4 @@
-csv: true
-tensorboard: false
-wandb:
-  enabled: true
-  mode: offline         # online: needs `wandb login`; falls back to offline with a message
-  project: atc-torchrl
+# Loggers: LoggerConfig in atc_torchrl/config.py. CSV always; W&B offline by default (logger.wandb.mode=online).
+defaults:
+  - base_logger
+  - _self_

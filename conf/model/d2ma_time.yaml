@@ -1,4 +1,5 @@
-# baseline of the paper (atc_torchrl/models/baselines.py)
+# D2MA, the N first intruders by time to the intersection (the paper's baseline). ModelConfig in atc_torchrl/config.py
+defaults:
+  - base_model
+  - _self_
 name: d2ma_time
-enc_dim: 128
-hidden_dim: 256

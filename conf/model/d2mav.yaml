@@ -1,4 +1,5 @@
-# baseline of the paper (atc_torchrl/models/baselines.py)
+# D2MAV: LSTM over the intruders sorted by distance, closest last (the paper's baseline). ModelConfig in atc_torchrl/config.py
+defaults:
+  - base_model
+  - _self_
 name: d2mav
-enc_dim: 128
-hidden_dim: 256

@@ -1,0 +1,254 @@
+"""Typed configuration: one dataclass per Hydra group, the one place where each default lives.
+
+conf/*.yaml (train.py's Hydra app) composes these schemas, registered with Hydra's ConfigStore as
+`base_config`, `env/base_env`, `model/base_model`, `algo/base_algo`, `collector/base_collector` and
+`logger/base_logger`; its YAML files hold only what a choice changes (a model's name, a case's sector).
+Every value is checked once, when the config is turned into these objects (`to_train_config`): a bad value
+is one ConfigError naming the field, before any work starts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from atc_torchrl.envs.config import EnvConfig
+from atc_torchrl.errors import ConfigError
+
+
+def _positive(prefix: str, name: str, v, integer: bool = False, zero: bool = False, allow_none: bool = False):
+    if v is None and allow_none:
+        return
+    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+    ok = ok and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if zero else v > 0)
+    if not ok:
+        kind = "integer" if integer else "number"
+        raise ConfigError(f"{prefix}.{name} = {v!r}: must be a {'non-negative' if zero else 'positive'} {kind}"
+                          + (" or null" if allow_none else ""))
+
+
+@dataclass
+class ModelConfig:
+    """The policy network (atc_torchrl/models). A field a model does not take is unused by it."""
+
+    name: str = "d2mav_a"  # d2mav_a (attention), d2mav / d2mav_time (LSTM), d2ma / d2ma_time (N closest)
+    enc_dim: int = 128  # ownship / intruder encoder width (the paper's)
+    hidden_dim: int = 256  # trunk width (the paper's)
+    attn_dim: Optional[int] = None  # d2mav_a: attention output width; null = enc_dim
+    lstm_dim: int = 128  # d2mav: LSTM width
+    n_closest: int = 5  # d2ma: intruders seen (the N closest)
+
+    def __post_init__(self):
+        from atc_torchrl.models.policy import NETS
+
+        if self.name not in NETS:
+            raise ConfigError(f"model.name = {self.name!r}: unknown; choose one of {sorted(NETS)}")
+        for name in ("enc_dim", "hidden_dim", "lstm_dim", "n_closest"):
+            _positive("model", name, getattr(self, name), integer=True)
+        _positive("model", "attn_dim", self.attn_dim, integer=True, allow_none=True)
+
+    def net_kwargs(self) -> dict:
+        """The constructor arguments of this model's network (the fields its class takes)."""
+        import inspect
+
+        from atc_torchrl.models.policy import NETS
+
+        params = inspect.signature(NETS[self.name][0].__init__).parameters
+        return {k: v for k, v in asdict(self).items() if k in params}
+
+
+@dataclass
+class AlgoConfig:
+    """PPO. The paper's values unless marked "ours" (the paper gives none; docs/reference/paper_results.yaml)."""
+
+    lr: float = 1.0e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 1.0e-4
+    critic_coef: float = 0.5  # ours: 1.0 destabilised case A after ~900 episodes (README, Results)
+    critic_loss: str = "l2"  # the paper's squared advantage (torchrl defaults to smooth_l1)
+    epochs: int = 2  # ours: 4 epochs collapsed on case A; 2 reached 29.8 in 2,068 episodes
+    minibatch_size: int = 4096  # ours: agent-steps per minibatch
+    max_grad_norm: float = 1.0  # ours
+    bf16: bool = False  # bfloat16 autocast for the network in the update (ours)
+    max_bad_steps: int = 5  # non-finite losses or gradients in a row (each step skipped) before the run stops
+
+    def __post_init__(self):
+        for name in ("lr", "clip_epsilon", "max_grad_norm"):
+            _positive("algo", name, getattr(self, name))
+        for name in ("entropy_coef", "critic_coef"):
+            _positive("algo", name, getattr(self, name), zero=True)
+        for name in ("gamma", "gae_lambda"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                raise ConfigError(f"algo.{name} = {v!r}: must be in [0, 1]")
+        for name in ("epochs", "max_bad_steps"):
+            _positive("algo", name, getattr(self, name), integer=True)
+        _positive("algo", "minibatch_size", self.minibatch_size, integer=True)
+        if self.minibatch_size < 2:
+            raise ConfigError(f"algo.minibatch_size = {self.minibatch_size}: must be at least 2 agent-steps")
+        if self.critic_loss not in ("l1", "l2", "smooth_l1"):
+            raise ConfigError(f"algo.critic_loss = {self.critic_loss!r}: choose one of l1, l2, smooth_l1")
+
+
+@dataclass
+class CollectorConfig:
+    """Collection: workers = 0 runs the episodes in this process; W > 0 runs W MultiSyncCollector workers."""
+
+    workers: int = 0
+    parallel_episodes: int = 30  # the paper's 30 parallel workers: episodes collected side by side per update
+    envs_per_worker: Optional[int] = None  # null = parallel_episodes / max(workers, 1)
+    steps: int = 128  # decision steps per episode stream per update (ours)
+
+    def __post_init__(self):
+        _positive("collector", "workers", self.workers, integer=True, zero=True)
+        _positive("collector", "parallel_episodes", self.parallel_episodes, integer=True)
+        _positive("collector", "envs_per_worker", self.envs_per_worker, integer=True, allow_none=True)
+        _positive("collector", "steps", self.steps, integer=True)
+
+    @property
+    def envs_per_process(self) -> int:
+        return self.envs_per_worker or max(1, math.ceil(self.parallel_episodes / max(self.workers, 1)))
+
+
+@dataclass
+class WandbConfig:
+    enabled: bool = True
+    mode: str = "offline"  # online: needs `wandb login`; falls back to offline with a message
+    project: str = "atc-torchrl"
+    timeout_s: float = 30.0  # online: how long to wait for W&B's server before logging offline
+
+
+@dataclass
+class LoggerConfig:
+    csv: bool = True  # always on: csv/ of the run dir
+    tensorboard: bool = False  # needs the tensorboard package
+    wandb: WandbConfig = field(default_factory=WandbConfig)
+
+    def __post_init__(self):
+        if self.wandb.mode not in ("online", "offline", "disabled"):
+            raise ConfigError(f"logger.wandb.mode = {self.wandb.mode!r}: choose online, offline or disabled")
+
+
+@dataclass
+class BudgetConfig:
+    """Stop at whichever budget comes first (null = no limit)."""
+
+    episodes: Optional[int] = 300
+    iterations: Optional[int] = None
+    minutes: Optional[float] = None
+    eval_episodes: int = 50  # greedy evaluation episodes at the end (a seed stream training never uses); 0 = none
+
+    def __post_init__(self):
+        for name in ("episodes", "iterations"):
+            _positive("train", name, getattr(self, name), integer=True, allow_none=True)
+        _positive("train", "minutes", self.minutes, allow_none=True)
+        _positive("train", "eval_episodes", self.eval_episodes, integer=True, zero=True)
+
+
+@dataclass
+class ConvergenceConfig:
+    window: int = 150  # the paper's rolling window
+    stop: bool = False  # stop training at convergence
+
+    def __post_init__(self):
+        _positive("convergence", "window", self.window, integer=True)
+
+
+@dataclass
+class CheckpointConfig:
+    every: int = 10  # iterations between checkpoints/last.pt; 0 = only at the end (best.pt on every new best)
+
+    def __post_init__(self):
+        _positive("checkpoint", "every", self.every, integer=True, zero=True)
+
+
+@dataclass
+class TrainConfig:
+    """The whole training run (train.py)."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    train: BudgetConfig = field(default_factory=BudgetConfig)
+    convergence: ConvergenceConfig = field(default_factory=ConvergenceConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    seed: int = 0
+    threads: int = 2  # learner's torch threads (set explicitly: MultiSyncCollector would lower it)
+    resume: Optional[str] = None  # a checkpoint (.pt) to continue: counters, optimiser, RNG streams, episodes
+    init_from: Optional[str] = None  # a checkpoint whose network weights start this run (transfer study)
+
+    def __post_init__(self):
+        _positive("", "threads", self.threads, integer=True)
+        if self.resume and self.init_from:
+            raise ConfigError("resume and init_from are both set: resume continues a run, init_from starts a new one")
+        epw = self.collector.envs_per_process
+        if self.env.simulator == "bluesky" and epw != 1:
+            c = self.collector
+            raise ConfigError(
+                f"env.simulator=bluesky flies one episode per process, but collector.workers={c.workers} with "
+                f"collector.parallel_episodes={c.parallel_episodes} puts {epw} in each: set "
+                f"collector.workers={c.parallel_episodes} (or collector.parallel_episodes=1 with workers=0)"
+            )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def to_train_config(cfg: Any) -> TrainConfig:
+    """A TrainConfig from a TrainConfig, a composed DictConfig or a plain dict (e.g. a checkpoint's config).
+    Unknown keys, wrong types and bad values are one ConfigError."""
+    if isinstance(cfg, TrainConfig):
+        return cfg
+    return typed(TrainConfig, cfg)
+
+
+def typed(schema, cfg: Any):
+    """`cfg` (dict or DictConfig) merged onto the schema's defaults and built (validated) as the dataclass."""
+    try:
+        if isinstance(cfg, DictConfig):
+            cfg = OmegaConf.to_container(cfg, resolve=True)
+        cfg = _renamed(dict(cfg or {}))
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), cfg))
+    except OmegaConfBaseException as exc:
+        raise ConfigError(omegaconf_message(exc)) from None
+
+
+def omegaconf_message(exc: OmegaConfBaseException) -> str:
+    """OmegaConf's multi-line report as one line: the key, then what is wrong."""
+    cause = exc.__cause__ if isinstance(exc.__cause__, ConfigError) else None
+    if cause is not None:  # a dataclass's own validation, raised while OmegaConf built it
+        return str(cause)
+    msg = str(getattr(exc, "msg", None) or exc).strip().splitlines()[0]
+    key = getattr(exc, "full_key", None)
+    return f"{key}: {msg}" if key else msg
+
+
+def _renamed(d: dict) -> dict:
+    """Configs of checkpoints written before env.backend became env.simulator."""
+    env = d.get("env")
+    if isinstance(env, dict) and "backend" in env:
+        env = dict(env)
+        env.setdefault("simulator", env.pop("backend"))
+        d["env"] = env
+    return d
+
+
+def register_configs() -> None:
+    """The schemas in Hydra's ConfigStore (conf/*.yaml name them in their defaults lists)."""
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=TrainConfig)
+    for group, node in (("env", EnvConfig), ("model", ModelConfig), ("algo", AlgoConfig),
+                        ("collector", CollectorConfig), ("logger", LoggerConfig)):
+        cs.store(group=group, name=f"base_{group}", node=node)
+
+
+register_configs()

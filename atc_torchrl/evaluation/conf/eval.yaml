@@ -1,0 +1,15 @@
+# The evaluation app (python -m atc_torchrl.evaluate): EvalConfig in atc_torchrl/evaluation/cli.py.
+defaults:
+  - base_eval
+  - _self_
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
+
+hydra:
+  run:
+    dir: .
+  sweep:
+    dir: multirun/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  output_subdir: null
+  job:
+    chdir: false
