@@ -17,7 +17,7 @@ from atc_torchrl.evaluation.rollout import ConstantPolicy, play, summarize
 from atc_torchrl.models import RandomPolicy
 from atc_torchrl.utils.report import emit_result, setup_logging
 
-PAPER = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_results.yaml"
+PAPER = Path(__file__).resolve().parents[1] / "docs" / "reference" / "paper_results.yaml"
 
 
 def main():

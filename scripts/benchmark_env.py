@@ -23,7 +23,7 @@ from atc_torchrl.utils.report import emit_result, setup_logging
 
 
 def measure(num_envs: int, compile: bool, case: str, aircraft: int, backend: str = "vector", episodes=None) -> dict:
-    env = make_env(case, num_envs=num_envs, aircraft=aircraft, seed=0, compile=compile, backend=backend)
+    env = make_env(case, num_envs=num_envs, aircraft=aircraft, seed=0, compile=compile, simulator=backend)
     policy = RandomPolicy(seed=0)
     t0 = time.perf_counter()
     play(env, policy, episodes=1, progress=False)  # warm-up (and compile)

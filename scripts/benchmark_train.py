@@ -3,7 +3,7 @@
     python scripts/benchmark_train.py [--iterations 6] [--warmup 1] [--bf16] [--workers 0] [overrides ...]
     python scripts/benchmark_train.py --iterations 3 model.enc_dim=16 model.hidden_dim=32 +case=B
 
-Runs train() (atc_torchrl/training/loop.py) on the composed Hydra config (conf/, default case A) for a few
+Runs train() (atc_torchrl/training/trainer.py) on the composed Hydra config (conf/, default case A) for a few
 iterations, timing collection, GAE and the PPO update of every iteration (the first `--warmup` iterations,
 which include torch.compile and allocator warm-up, are left out of the rates). Then:
 
@@ -81,77 +81,74 @@ def d2mav_a_flops(model: dict, k: float) -> float:
 
 # ----- instrumented run ------------------------------------------------------------------------------------
 class Probe:
-    """Wraps the loop's add_advantages and ppo_update (names looked up by train() at call time) to time each
-    phase and record the shapes of the work; a global forward hook counts every call of the network."""
+    """A trainer hook (atc_torchrl/training/trainer.py): times the collect, advantages (GAE) and update phases
+    of every iteration and records the shapes of their work; a global forward hook counts every call of the
+    network, attributed to the phase the trainer is in."""
 
-    def __init__(self, loop, model: dict):
+    def __init__(self, model: dict):
         from atc_torchrl.models.common import IntruderPolicyNet
 
-        self.loop, self.model, self.iters, self.phase = loop, model, [], "collect"
-        self._gae, self._ppo, self._net_cls = loop.add_advantages, loop.ppo_update, IntruderPolicyNet
-        self.t_last, self.hook = None, None
+        self.model, self.iters, self._net_cls = model, [], IntruderPolicyNet
+        self.trainer, self.hook, self.t0 = None, None, {}
         self.work = self._fresh()
 
     @staticmethod
     def _fresh():
-        return {p: {"flops": 0.0, "rows": 0, "k_rows": 0} for p in ("collect", "gae", "update")}
+        return {p: {"flops": 0.0, "rows": 0, "k_rows": 0} for p in ("collect", "advantages", "update")}
 
     def _on_forward(self, module, args, output):
-        if not isinstance(module, self._net_cls) or len(args) < 2:
+        phase = self.trainer.phase if self.trainer is not None else None
+        if phase not in self.work or not isinstance(module, self._net_cls) or len(args) < 2:
             return
         obs, intr = args[0], args[1]
         rows, k = obs.reshape(-1, obs.shape[-1]).shape[0], max(intr.shape[-2], 1)
-        w = self.work[self.phase]
+        w = self.work[phase]
         w["flops"] += rows * d2mav_a_flops(self.model, k) * (3 if torch.is_grad_enabled() else 1)
         w["rows"] += rows
         w["k_rows"] += rows * k
 
     def __enter__(self):
-        self.loop.add_advantages, self.loop.ppo_update = self.add_advantages, self.ppo_update
         self.hook = torch.nn.modules.module.register_module_forward_hook(self._on_forward)
-        self.t_last = time.perf_counter()
         return self
 
     def __exit__(self, *exc):
-        self.loop.add_advantages, self.loop.ppo_update = self._gae, self._ppo
         self.hook.remove()
 
-    def add_advantages(self, batch, *args, **kwargs):
-        t0 = time.perf_counter()
-        self.phase = "gae"
-        try:
-            out = self._gae(batch, *args, **kwargs)
-        finally:
-            self.phase = "collect"
-        done = batch.get(("next", "done")).squeeze(-1)
-        steps = batch.get(("next", "stats", "steps"))[done]
-        mask = batch.get(("agents", "mask"))
-        real_k = batch.get(("agents", "intruder_mask")).sum(-1)[mask]
-        self.iters.append({
-            "collect_s": t0 - self.t_last,
-            "gae_s": time.perf_counter() - t0,
-            "frames": batch.numel(),
-            "k_cap": batch.get(("agents", "intruder_mask")).shape[-1],
-            "agent_steps": int(mask.sum()),
-            "episodes": int(done.sum()),
-            "episode_steps": steps.tolist(),
-            "real_k_mean": float(real_k.float().mean()) if real_k.numel() else 0.0,
-            "real_k_max": int(real_k.max()) if real_k.numel() else 0,
-        })
-        return out
+    def on_phase_start(self, trainer, phase):
+        self.trainer = trainer
+        self.t0[phase] = time.perf_counter()
 
-    def ppo_update(self, loss, optim, flat, algo, generator):
-        t0 = time.perf_counter()
-        self.phase = "update"
-        try:
-            out = self._ppo(loss, optim, flat, algo, generator)
-        finally:
-            self.phase = "collect"
-        t1 = time.perf_counter()
-        self.iters[-1].update(update_s=t1 - t0, work=self.work)  # collect: since the last update ended
-        self.work = self._fresh()
-        self.t_last = t1  # the next collection starts about now (weights sync, logging: tiny)
-        return out
+    def on_phase_end(self, trainer, phase, value):
+        dt = time.perf_counter() - self.t0[phase]
+        if phase == "collect":
+            batch = value
+            done = batch.get(("next", "done")).squeeze(-1)
+            mask = batch.get(("agents", "mask"))
+            real_k = batch.get(("agents", "intruder_mask")).sum(-1)[mask]
+            self.iters.append({
+                "collect_s": dt,
+                "frames": batch.numel(),
+                "k_cap": batch.get(("agents", "intruder_mask")).shape[-1],
+                "agent_steps": int(mask.sum()),
+                "episodes": int(done.sum()),
+                "episode_steps": batch.get(("next", "stats", "steps"))[done].tolist(),
+                "real_k_mean": float(real_k.float().mean()) if real_k.numel() else 0.0,
+                "real_k_max": int(real_k.max()) if real_k.numel() else 0,
+            })
+        elif phase == "advantages":
+            self.iters[-1]["gae_s"] = dt
+        elif phase == "update":
+            self.iters[-1].update(update_s=dt, work=self.work)
+            self.work = self._fresh()
+
+
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16); elsewhere torch emulates it slowly."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def compose(overrides: list[str]) -> dict:
@@ -178,32 +175,42 @@ def main():
     if a.iterations <= a.warmup:
         p.error(f"--iterations ({a.iterations}) must exceed --warmup ({a.warmup})")
 
+    from atc_torchrl.config import to_train_config
     from atc_torchrl.errors import ConfigError
-    from atc_torchrl.training import loop
+    from atc_torchrl.training.trainer import train
 
     overrides = [
         f"train.iterations={a.iterations}", "train.episodes=null", "train.minutes=null",
         f"collector.workers={a.workers}", f"algo.bf16={str(a.bf16).lower()}", "logger.wandb.enabled=false",
-        "checkpoint.every=0", "convergence.stop=false",
+        "checkpoint.every=0", "convergence.stop=false", "train.eval_episodes=0",
         *([f"threads={a.threads}"] if a.threads else []), *a.overrides,
     ]
     try:
         cfg = compose(overrides)
+        to_train_config(cfg)  # every bad value before any work
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
     except Exception as exc:  # hydra's override / missing-key errors
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     load0 = loadavg()
     torch.set_num_threads(int(cfg["threads"]))
     log.info("matmul rate, %d threads (2048^3 torch.mm, best of 5) ...", torch.get_num_threads())
-    peak = {"fp32": matmul_rate(torch.float32), "bf16": matmul_rate(torch.bfloat16)}
-    log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])
+    peak = {"fp32": matmul_rate(torch.float32)}
+    if native_bf16() or a.bf16:
+        peak["bf16"] = matmul_rate(torch.bfloat16)
+        log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])
+    else:  # emulated bf16 runs at ~2 GFLOP/s: timing it would take minutes and say nothing useful
+        log.info("  fp32 %.1f GFLOP/s; this CPU has no native bf16 (no AMX / AVX512-BF16): bf16 not timed",
+                 peak["fp32"])
 
     log.info("training %d iterations (%d warm-up): case %s, model %s, %d workers, bf16 %s",
              a.iterations, a.warmup, cfg["env"]["case"], cfg["model"]["name"], a.workers, a.bf16)
     t0 = time.perf_counter()
     try:
-        with Probe(loop, cfg["model"]) as probe:
-            summary = loop.train(cfg, a.out)
+        with Probe(cfg["model"]) as probe:
+            summary = train(cfg, a.out, hooks=[probe])
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -250,7 +257,7 @@ def main():
         def phase(name):
             return {k: sum(it["work"][name][k] for it in its) for k in ("flops", "rows", "k_rows")}
 
-        col, gae, upd = phase("collect"), phase("gae"), phase("update")
+        col, gae, upd = phase("collect"), phase("advantages"), phase("update")
         collect_estimated = col["rows"] == 0  # worker processes: their network calls are not seen here
         if collect_estimated:
             col = {"flops": sum(it["agent_steps"] * d2mav_a_flops(model, max(it["real_k_max"], 1)) for it in its),
@@ -295,7 +302,8 @@ def table(r: dict):
         f"  collect {r['collect_agent_steps_per_s']} agent-steps/s; update {r['update_agent_steps_per_s']} "
         f"agent-step-epochs/s; real intruders mean {r['real_intruders_mean']} max {r['real_intruders_max']} "
         f"(K cap {r['k_cap']})",
-        f"  matmul 2048^3: fp32 {r['matmul_gflops']['fp32']} GFLOP/s, bf16 {r['matmul_gflops']['bf16']} GFLOP/s",
+        f"  matmul 2048^3: fp32 {r['matmul_gflops']['fp32']} GFLOP/s, bf16 "
+        f"{r['matmul_gflops'].get('bf16', 'not timed (no native bf16)')} GFLOP/s",
     ]
     if "achieved_gflops" in r:
         g, f = r["achieved_gflops"], r["fraction_of_matmul"]

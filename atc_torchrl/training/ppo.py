@@ -93,7 +93,7 @@ class FiniteGuard:
         if self.in_row >= self.limit:
             raise TrainingDiverged(
                 f"the update diverged: {self.in_row} optimiser steps in a row had a non-finite {what} (each was "
-                f"skipped); lower algo.lr (now {lr:g}) or algo.max_grad_norm; the last good checkpoint is kept"
+                f"skipped); lower algo.lr (now {lr:g}) or algo.max_grad_norm"
             )
 
     def good(self):

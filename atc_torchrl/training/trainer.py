@@ -35,7 +35,7 @@ from atc_torchrl.checkpoint import (
 )
 from atc_torchrl.config import TrainConfig, to_train_config, typed
 from atc_torchrl.envs.config import EnvConfig
-from atc_torchrl.errors import ConfigError, Interrupted, WorkerFailure
+from atc_torchrl.errors import ConfigError, Interrupted, TrainingDiverged, WorkerFailure
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.training.collect import batches, make_collector
 from atc_torchrl.training.episodes import EpisodeTracker
@@ -115,7 +115,8 @@ class Trainer:
         self.tracker = EpisodeTracker(cfg.env.aircraft, cfg.convergence.window)
         self.counters = {"iteration": 0, "frames": 0, "agent_steps": 0, "wall_s": 0.0, "best_score": -math.inf}
         self.gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "minibatches"))
-        self._best = None  # (score, weights) to write as best.pt in the checkpoint phase
+        self._best = None  # the weights to write as best.pt in the checkpoint phase
+        self.saved: dict[str, int] = {}  # checkpoint name -> the iteration it was saved at, in this run
         self.resumed = self._load_start()
         self.failure_file = self.run_dir / "worker_failure.txt"
         self.failure_file.unlink(missing_ok=True)
@@ -230,9 +231,17 @@ class Trainer:
         every = self.cfg.checkpoint.every
         if self._best is not None:
             save_checkpoint(self.ckpt_dir / "best.pt", self.payload(weights=self._best, env=False))
+            self.saved["best.pt"] = self.counters["iteration"]
             self._best = None
         if final or (every > 0 and self.counters["iteration"] % every == 0):
             save_checkpoint(self.ckpt_dir / "last.pt", self.payload())
+            self.saved["last.pt"] = self.counters["iteration"]
+
+    def kept(self) -> str:
+        """What is on disk from this run, for the line that ends it."""
+        if not self.saved:
+            return f"no checkpoint was written yet in {self.ckpt_dir}"
+        return "kept: " + ", ".join(f"{self.ckpt_dir / k} (iteration {i})" for k, i in sorted(self.saved.items()))
 
     def evaluate(self):
         """Greedy, on the evaluation seed stream (never used in training)."""
@@ -265,7 +274,10 @@ class Trainer:
                     if signals.signum:
                         break
                     flat = self._phase("advantages", self.advantages, batch)
-                    metrics = self._phase("update", self.update, flat)
+                    try:
+                        metrics = self._phase("update", self.update, flat)
+                    except TrainingDiverged as exc:
+                        raise TrainingDiverged(f"{exc} at iteration {c['iteration'] + 1}; {self.kept()}") from None
                     now = time.perf_counter()
                     metrics.update(collect_s=t1 - t0, update_s=now - t1)
                     c["wall_s"] = now - t_start
