@@ -38,6 +38,9 @@ def main(cfg: DictConfig) -> float:
     except (WorkerFailure, TrainingDiverged, WriteError) as exc:  # the message names the cause and what is kept
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(1)
+    except OSError as exc:  # a log or result write failed (disk full, read-only): checkpoints are atomic
+        print(f"error: cannot write {exc.filename or 'an output'}: {exc.strerror or exc}", file=sys.stderr)
+        sys.exit(1)
     except Interrupted as exc:
         print(str(exc), file=sys.stderr)
         sys.exit(128 + exc.signum)

@@ -42,6 +42,9 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
         tmp.unlink(missing_ok=True)
         raise WriteError(f"cannot write {path}: {exc.strerror or exc}; the previous {path.name} is kept "
                          "(free space, or run in a writable folder: hydra.run.dir=...)") from None
+    except BaseException:  # e.g. a second Ctrl-C mid-write: no partial file either
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

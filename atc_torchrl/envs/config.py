@@ -131,5 +131,6 @@ def _build(cls, d: dict, prefix: str):
     known = {f.name for f in fields(cls)}
     bad = sorted(set(d) - known)
     if bad:
-        raise ConfigError(f"{prefix}: unknown field(s) {bad}; allowed: {sorted(known)}")
+        hint = "; env.backend is now env.simulator" if "backend" in bad and prefix == "env" else ""
+        raise ConfigError(f"{prefix}: unknown field(s) {bad}; allowed: {sorted(known)}{hint}")
     return cls(**d)
