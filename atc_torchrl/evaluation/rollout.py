@@ -73,7 +73,8 @@ def summarize(result: dict) -> dict:
         "episodes": len(result["score"]),
         "score_mean": round(score.mean().item(), 4),
         "score_std": round(score.std().item(), 4) if len(score) > 1 else 0.0,
-        "score_median": score.median().item(),
+        # the true median (mean of the two middle values for an even count): torch.median gives the lower one
+        "score_median": score.quantile(0.5).item(),
         "los_aircraft_per_episode": round(sum(result["los_aircraft"]) / len(score), 4),
         "los_pairs_per_episode": round(sum(result["los_pairs"]) / len(score), 4),
         "action_fraction": {"decelerate": round(frac[0], 4), "hold": round(frac[1], 4), "accelerate": round(frac[2], 4)},
