@@ -67,13 +67,31 @@ def batches(collector, failure_file):
         except StopIteration:
             return
         except Exception as exc:
-            if failure_file is not None and failure_file.is_file() and failure_file.read_text().strip():
-                raise WorkerFailure(f"collection failed: {failure_file.read_text().strip()}") from exc
-            dead = dead_workers(collector)
-            if dead:
-                raise WorkerFailure(f"collection failed: {dead}") from exc
+            failure = worker_failure(collector, failure_file)
+            if failure:
+                raise WorkerFailure(f"collection failed: {failure}") from exc
             raise
         yield batch
+
+
+def sync_weights(collector, failure_file=None):
+    """Send the learner's new weights to the workers (in-process: nothing to send).
+
+    torchrl 0.14's shared-memory weight sync then waits for every worker's acknowledgement with no timeout,
+    so a worker that died while the learner was updating (workers idle, e.g. killed by the OOM killer) would
+    hang the run for ever: such a worker is a WorkerFailure here, before that wait."""
+    failure = worker_failure(collector, failure_file)
+    if failure:
+        raise WorkerFailure(f"collection failed: {failure}")
+    collector.update_policy_weights_()
+
+
+def worker_failure(collector, failure_file) -> str:
+    """A failed worker's own message (episode, seed, cause) when it left one, else which workers died and
+    how; "" when every worker is alive."""
+    if failure_file is not None and failure_file.is_file() and failure_file.read_text().strip():
+        return failure_file.read_text().strip()
+    return dead_workers(collector)
 
 
 def dead_workers(collector) -> str:
@@ -81,7 +99,10 @@ def dead_workers(collector) -> str:
     procs = getattr(collector, "procs", None) or []
     gone = []
     for w, p in enumerate(procs):
-        code = p.exitcode
+        try:
+            code = p.exitcode
+        except ValueError:  # closed: once one worker has died, torchrl terminates and closes the others
+            continue
         if code is not None and code != 0:
             how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
             gone.append(f"worker {w} (pid {p.pid}) {how}")

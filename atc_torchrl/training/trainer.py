@@ -37,7 +37,7 @@ from atc_torchrl.config import TrainConfig, to_train_config, typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError, Interrupted, TrainingDiverged, WorkerFailure
 from atc_torchrl.models import make_actor_critic
-from atc_torchrl.training.collect import batches, make_collector
+from atc_torchrl.training.collect import batches, make_collector, sync_weights
 from atc_torchrl.training.episodes import EpisodeTracker
 from atc_torchrl.training.loggers import make_loggers
 from atc_torchrl.training.ppo import FiniteGuard, add_advantages, make_loss, ppo_update, valid_entries
@@ -96,6 +96,9 @@ class Trainer:
         self._log_file = logging.FileHandler(self.run_dir / "train.log")  # the run's log, beside its results
         self._log_file.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%Y-%m-%d %H:%M:%S"))
         log.addHandler(self._log_file)
+        self._log_level = log.level  # put back by close()
+        if log.getEffectiveLevel() > logging.INFO:  # train() called with no logging set up (tests, notebooks):
+            log.setLevel(logging.INFO)  # train.log still gets the run's lines
         self.loggers = None
         try:
             self._build()
@@ -116,6 +119,7 @@ class Trainer:
         self.counters = {"iteration": 0, "frames": 0, "agent_steps": 0, "wall_s": 0.0, "best_score": -math.inf}
         self.gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "minibatches"))
         self._best = None  # the weights to write as best.pt in the checkpoint phase
+        self._signals: StopSignals | None = None  # while run() runs
         self.saved: dict[str, int] = {}  # checkpoint name -> the iteration it was saved at, in this run
         self.resumed = self._load_start()
         self.failure_file = self.run_dir / "worker_failure.txt"
@@ -204,7 +208,8 @@ class Trainer:
 
     def update(self, flat):
         metrics = ppo_update(self.loss, self.optim, flat, self.cfg.algo, self.gen, self.guard)
-        self.collector.update_policy_weights_()
+        if not (self._signals and self._signals.signum):  # stopping: no more batches, no weights to send
+            sync_weights(self.collector, self.failure_file)  # a dead worker fails here, not hangs
         return metrics
 
     def log_metrics(self, metrics: dict, batch, dt: float):
@@ -267,9 +272,15 @@ class Trainer:
         t_start = time.perf_counter() - c["wall_s"]
         try:
             with StopSignals() as signals:
+                self._signals = signals
                 while not signals.signum:
                     t0 = time.perf_counter()
-                    batch = self._phase("collect", self.collect)
+                    try:
+                        batch = self._phase("collect", self.collect)
+                    except WorkerFailure:
+                        if signals.signum:  # the signal reached the workers too (its process group, a scheduler)
+                            break
+                        raise
                     t1 = time.perf_counter()
                     if signals.signum:
                         break
@@ -277,7 +288,8 @@ class Trainer:
                     try:
                         metrics = self._phase("update", self.update, flat)
                     except TrainingDiverged as exc:
-                        raise TrainingDiverged(f"{exc} at iteration {c['iteration'] + 1}; {self.kept()}") from None
+                        msg = str(exc).replace("diverged:", f"diverged at iteration {c['iteration'] + 1}:", 1)
+                        raise TrainingDiverged(f"{msg}; {self.kept()}") from None
                     now = time.perf_counter()
                     metrics.update(collect_s=t1 - t0, update_s=now - t1)
                     c["wall_s"] = now - t_start
@@ -295,6 +307,7 @@ class Trainer:
                         f"interrupted by {name}: saved {self.ckpt_dir / 'last.pt'} at iteration {c['iteration']} "
                         f"({self.tracker.episodes} episodes); continue with resume={self.ckpt_dir / 'last.pt'}"))
         finally:
+            self._signals = None
             bar.close()
             self.collector.shutdown()
         self._plot()
@@ -302,12 +315,15 @@ class Trainer:
         return self.result(evaluation)
 
     def close(self):
-        """Close the loggers and the run log (idempotent; `train` calls it however the run ended)."""
+        """Close the collector, the loggers and the run log (idempotent; `train` calls it however the run ended)."""
+        if getattr(self, "collector", None) is not None:  # run() shuts it down; a Trainer never run has workers
+            self.collector.shutdown(raise_on_error=False)
         if self.loggers is not None:
             self.loggers.close()
             self.loggers = None
         if self._log_file is not None:
             log.removeHandler(self._log_file)
+            log.setLevel(self._log_level)
             self._log_file.close()
             self._log_file = None
 

@@ -1,0 +1,596 @@
+"""Faults: real signals to real train.py processes (SIGINT, SIGTERM, SIGKILL of the learner and of a worker),
+divergence, non-finite checkpoints, bad input, a full or read-only disk, resume with changed settings, what is
+kept on disk each time, and that a resumed run continues it.
+
+Process faults run train.py as a subprocess (in its own session), wait until it has made progress (last.pt
+written with checkpoint.every=1, or its CSV scalars written) and signal that process by pid, or one of its
+worker processes (found as its children in /proc), or its process group. Everything else runs in-process on
+the tiny configs of tests/test_training.py.
+"""
+
+import errno
+import hashlib
+import logging
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from tensordict import TensorDict
+
+from atc_torchrl.checkpoint import ACTOR_PREFIX, load_checkpoint, non_finite
+from atc_torchrl.errors import WriteError
+from atc_torchrl.models.policy import OBS_KEY, VALUE_KEY
+from atc_torchrl.training.ppo import ADV_KEY, TARGET_KEY, add_advantages
+from atc_torchrl.training.trainer import Hook, Trainer, train
+from tests.test_training import ROOT, TINY, config
+
+NO_EVAL = "train.eval_episodes=0"  # the final greedy evaluation is not what these tests are about
+FOREVER = ["train.iterations=100000", "train.episodes=null"]  # runs until signalled
+EVERY = "checkpoint.every=1"  # last.pt after every iteration: the sign that a run has made progress
+WORKERS = ["collector.workers=2", "collector.parallel_episodes=2"]
+
+
+def tiny(*overrides):
+    return config(NO_EVAL, *overrides)
+
+
+# ----- real processes ------------------------------------------------------------------------------------------
+class TrainPy:
+    """`python train.py TINY... overrides hydra.run.dir=run_dir`, stdout / stderr to files (no pipe to fill)."""
+
+    def __init__(self, tmp_path: Path, run_dir: Path | None, *overrides, name: str = "train", module=None,
+                 raw: bool = False):
+        """module: `python -m module overrides` instead; raw: `python train.py overrides` (nothing added)."""
+        self.run_dir = run_dir
+        self.out_path, self.err_path = tmp_path / f"{name}.stdout", tmp_path / f"{name}.stderr"
+        if module:
+            args = ["-m", module, *overrides]
+        elif raw:
+            args = ["train.py", *overrides]
+        else:
+            args = ["train.py", *TINY, NO_EVAL, *overrides, f"hydra.run.dir={run_dir}"]
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=out, stderr=err,
+                                         start_new_session=True)  # its own process group: train.py + workers
+        self.seen_children: set[int] = set()
+        STARTED.append(self)
+
+    @property
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    @property
+    def stdout(self) -> str:
+        return self.out_path.read_text()
+
+    def error_lines(self) -> list[str]:
+        return [line for line in self.stderr.splitlines() if line.startswith("error:")]
+
+    def wait_for(self, predicate, what: str, timeout: float = 120):
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if self.proc.poll() is not None:
+                pytest.fail(f"train.py exited with {self.proc.returncode} before {what}:\n{self.stderr[-3000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail(f"no {what} within {timeout} s:\n{self.stderr[-3000:]}")
+            time.sleep(0.1)
+
+    def finish(self, timeout: float = 90) -> int:
+        """The exit code; a process that does not exit in time is killed (with its workers) and fails the test."""
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill_all()
+            pytest.fail(f"train.py hung: no exit within {timeout} s after the fault:\n{self.stderr[-3000:]}")
+
+    def children(self) -> list[int]:
+        pids = []
+        for f in Path(f"/proc/{self.proc.pid}/task").glob("*/children"):
+            try:
+                pids += [int(p) for p in f.read_text().split()]
+            except OSError:  # the thread ended meanwhile
+                pass
+        self.seen_children.update(pids)
+        return pids
+
+    def workers(self) -> list[int]:
+        """The collector's worker processes (spawned: `spawn_main` on their command line; not the resource
+        tracker, the other child of a process that spawns)."""
+        return sorted(p for p in self.children() if b"spawn_main" in cmdline(p))
+
+    def kill_all(self):
+        if self.proc.poll() is None:  # still running: its process group is certainly ours
+            self.children()
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+        for pid in self.seen_children:
+            if alive(pid) and b"spawn_main" in cmdline(pid):  # still our worker (not a reused pid)
+                kill(pid, signal.SIGKILL)
+
+
+STARTED: list[TrainPy] = []
+
+
+@pytest.fixture(autouse=True)
+def no_leftover_processes():
+    yield
+    while STARTED:
+        STARTED.pop().kill_all()
+
+
+def cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie, exited but not reaped, is not)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def proc_state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "?"
+
+
+def kill(pid: int, sig):
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def episodes(ck: dict) -> int:
+    return len(ck["tracker"]["stats"]["score"])
+
+
+def episodes_logged(run_dir: Path):
+    """A predicate: the run has logged finished episodes (its CSV scalars are written every iteration)."""
+    return lambda: any(f.stat().st_size for f in run_dir.glob("csv/*/scalars/score_mean.csv"))
+
+
+def saved_progress(path: Path, iterations: int = 1, min_episodes: int = 0):
+    """A predicate: `path` is a checkpoint of at least that many iterations and finished episodes."""
+    def check():
+        if not path.is_file():
+            return False
+        ck = load_checkpoint(path)  # written atomically: it always loads, also while the run goes on
+        return ck["counters"]["iteration"] >= iterations and episodes(ck) >= min_episodes
+    return check
+
+
+def assert_resume_continues(last: Path, run_dir: Path):
+    """resume=last runs two more iterations, and the saved episodes are the first of the resumed run's."""
+    ck = load_checkpoint(last)
+    n, scores = ck["counters"]["iteration"], ck["tracker"]["stats"]["score"].tolist()
+    result = train(tiny(f"train.iterations={n + 2}", f"resume={last}"), run_dir)
+    assert result["iterations"] == n + 2 > n
+    assert result["episodes"] >= len(scores)
+    resumed = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert resumed["counters"]["iteration"] == n + 2
+    assert resumed["tracker"]["stats"]["score"].tolist()[: len(scores)] == scores
+    return result
+
+
+# ----- 1, 2: SIGINT / SIGTERM: a final last.pt, exit 130 / 143, resume continues ------------------------------
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_saves_last_pt_and_resume_continues(tmp_path, sig):
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last.pt"
+    p = TrainPy(tmp_path, run, *FOREVER, "checkpoint.every=0")  # only the final save writes last.pt
+    p.wait_for(episodes_logged(run), "a finished episode")
+    assert not last.exists()
+    p.proc.send_signal(sig)
+    assert p.finish() == 128 + sig
+    err = p.stderr
+    assert "Traceback" not in err, err[-3000:]
+    name = signal.Signals(sig).name
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"interrupted by {name}: saved"), err[-2000:]
+    m = re.fullmatch(rf"interrupted by {name}: saved (\S+) at iteration (\d+) \((\d+) episodes\); "
+                     r"continue with resume=(\S+)", line)
+    assert m, line
+    assert m.group(1) == m.group(4) == str(last)
+    ck = load_checkpoint(last)
+    assert ck["counters"]["iteration"] == int(m.group(2)) >= 1
+    assert episodes(ck) == int(m.group(3)) >= 1
+    assert not list(run.rglob("*.tmp"))
+    log = (run / "train.log").read_text()
+    assert f"training d2mav_a on case A in {run}" in log
+    assert f"{name} received: stopping after this phase" in log
+    assert_resume_continues(last, tmp_path / "resumed")
+
+
+# ----- 3: SIGKILL of the learner: last.pt still loads, a stale .tmp breaks nothing ------------------------------
+def test_sigkill_of_the_learner_keeps_a_loadable_last_pt(tmp_path):
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last.pt"
+    p = TrainPy(tmp_path, run, *FOREVER, EVERY)
+    p.wait_for(saved_progress(last, iterations=3, min_episodes=1), "last.pt rewritten a few times")
+    p.proc.send_signal(signal.SIGKILL)
+    assert p.finish() == -signal.SIGKILL
+    ck = load_checkpoint(last)  # atomic writes: the newest complete checkpoint, never a torn one
+    assert ck["counters"]["iteration"] >= 3 and not non_finite(ck["loss"])
+    tmp = last.with_name("last.pt.tmp")
+    if not tmp.exists():  # what a kill in the middle of a write leaves: a torn temporary file
+        tmp.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    assert_resume_continues(last, run)  # resumed in the same run dir: the stale .tmp is overwritten, then renamed
+    assert not list(run.rglob("*.tmp"))
+
+
+# ----- 4: SIGKILL of a worker: one error line, exit 1, no hang ----------------------------------------------
+PHASES = {  # what the workers do when the fault comes
+    "update": ["algo.epochs=300"],  # wait: the learner is in a long update (~3 s; then it sends them its weights)
+    "collect": ["collector.steps=200", "algo.epochs=1"],  # step their episodes: the learner waits for the batch
+}
+
+
+def worker_run_in(tmp_path: Path, when: str) -> tuple[TrainPy, list[int]]:
+    """A run with two workers, caught (after its first iteration) while its workers are in phase `when`."""
+    run = tmp_path / "run"
+    p = TrainPy(tmp_path, run, *WORKERS, *FOREVER, "checkpoint.every=0", *PHASES[when])
+    p.wait_for(lambda: any(f.stat().st_size for f in run.glob("csv/*/scalars/loss_objective.csv")),
+               "the first iteration", timeout=180)
+    workers = p.workers()
+    assert len(workers) == 2, (workers, [cmdline(c) for c in p.children()])
+    if when == "update":
+        time.sleep(1.0)  # past the next (short) collection, into the long update
+    wanted = "S" if when == "update" else "R"  # sleeping on their pipe / running
+    deadline = time.monotonic() + 20
+    while proc_state(workers[0]) != wanted and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return p, workers
+
+
+@pytest.mark.parametrize("when", list(PHASES))
+def test_sigkill_of_a_worker_is_one_error_line(tmp_path, when):
+    """update: torchrl's weight sync waited for the dead worker's acknowledgement for ever (a hang)."""
+    p, workers = worker_run_in(tmp_path, when)
+    victim = workers[0]
+    kill(victim, signal.SIGKILL)
+    rc = p.finish(timeout=90)
+    err = p.stderr
+    assert rc == 1, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    lines = p.error_lines()
+    assert len(lines) == 1, err[-3000:]
+    assert re.match(rf"error: collection failed: worker \d \(pid {victim}\) killed by SIGKILL", lines[0]), lines
+    time.sleep(0.5)
+    assert not [w for w in workers if alive(w)], "worker processes outlived train.py"
+
+
+@pytest.mark.parametrize("when", list(PHASES))
+def test_sigterm_to_the_process_group_with_workers_saves_last_pt(tmp_path, when):
+    """A scheduler (SLURM's scancel, systemd, `kill -TERM -PGID`) signals every process of the run: the workers
+    die of it too, and the run still ends as interrupted with last.pt saved, not as a worker failure."""
+    p, workers = worker_run_in(tmp_path, when)
+    last = p.run_dir / "checkpoints" / "last.pt"
+    assert not last.exists()  # checkpoint.every=0: only the final save writes it
+    os.killpg(p.proc.pid, signal.SIGTERM)  # its own session (start_new_session): the run's processes only
+    assert p.finish() == 128 + signal.SIGTERM, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr and not p.error_lines(), p.stderr[-3000:]
+    m = re.match(r"interrupted by SIGTERM: saved \S+ at iteration (\d+) ", p.stderr.strip().splitlines()[-1])
+    assert m, p.stderr[-2000:]
+    assert load_checkpoint(last)["counters"]["iteration"] == int(m.group(1)) >= 1
+
+
+# ----- 5: divergence, and checkpoints with non-finite weights ----------------------------------------------
+def test_divergence_is_one_line_and_non_finite_checkpoints_are_refused(tmp_path):
+    run = tmp_path / "diverged"
+    p = TrainPy(tmp_path, run, "algo.lr=1e6", "train.iterations=50", EVERY, name="diverged")
+    good = tmp_path / "good"
+    train(tiny("train.iterations=1"), good)  # meanwhile, in this process: a good checkpoint to spoil
+    assert p.finish() == 1, p.stderr[-3000:]
+    lines = p.error_lines()
+    assert len(lines) == 1 and lines[0].startswith("error: the update diverged at iteration "), p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    for path, iteration in re.findall(r"(\S+\.pt) \(iteration (\d+)\)", lines[0]):  # what it says it kept
+        assert load_checkpoint(path)["counters"]["iteration"] == int(iteration), lines[0]
+    for f in run.rglob("*.pt"):
+        assert not non_finite(load_checkpoint(f)["loss"]), f
+    assert not list(run.rglob("*.tmp"))
+
+    payload = torch.load(good / "checkpoints" / "last.pt", weights_only=True)
+    key = next(k for k, v in payload["loss"].items() if k.startswith(ACTOR_PREFIX) and v.is_floating_point())
+    payload["loss"][key].view(-1)[0] = float("nan")
+    bad = tmp_path / "nan" / "checkpoints" / "last.pt"
+    bad.parent.mkdir(parents=True)
+    torch.save(payload, bad)
+    before = bad.read_bytes()
+    ev = TrainPy(tmp_path, None, f"checkpoint={bad}", "episodes=2", "num_envs=2", "progress=false", name="eval",
+                 module="atc_torchrl.evaluate")
+    res = TrainPy(tmp_path, tmp_path / "resumed", f"resume={bad}", "train.iterations=2", name="resume")
+    for proc, what in ((ev, "the evaluation CLI"), (res, "train.py resume=")):
+        assert proc.finish() == 2, (what, proc.stderr[-3000:])
+        lines = proc.error_lines()
+        assert len(lines) == 1 and "not finite" in lines[0], (what, proc.stderr[-3000:])
+        named = re.search(r"\((\S+) holds NaN or inf\)", lines[0])  # the spoilt tensor (evaluation: the bare net's)
+        assert named and key.endswith(named.group(1)), (what, lines[0])
+        assert "Traceback" not in proc.stderr, what
+    assert not (tmp_path / "nan" / "eval").exists()  # nothing played, nothing written
+    assert not (tmp_path / "resumed" / "checkpoints" / "last.pt").exists()
+    assert bad.read_bytes() == before
+
+
+# ----- 6: resume applies this run's hyperparameters -----------------------------------------------------------
+def test_resume_applies_the_new_learning_rate(tmp_path):
+    first = tmp_path / "first"
+    train(tiny("train.iterations=2"), first)
+    last = first / "checkpoints" / "last.pt"
+    ck = load_checkpoint(last)
+    assert {g["lr"] for g in ck["optim"]["param_groups"]} == {1e-4}
+    trainer = Trainer(tiny("algo.lr=0.00037", f"resume={last}"), tmp_path / "resumed")
+    try:
+        assert [g["lr"] for g in trainer.optim.param_groups] == [0.00037] * len(ck["optim"]["param_groups"])
+        steps = {int(s["step"]) for s in trainer.optim.state_dict()["state"].values()}
+        assert steps == {int(s["step"]) for s in ck["optim"]["state"].values()} and steps != {0}  # Adam restored
+    finally:
+        trainer.close()
+    assert yaml.safe_load((tmp_path / "resumed" / "config.yaml").read_text())["algo"]["lr"] == 0.00037
+
+
+# ----- 7: resume with another env config --------------------------------------------------------------------
+def test_resume_with_another_case_starts_fresh_episodes_and_another_aircraft_count_is_refused(tmp_path):
+    a = tmp_path / "a"
+    train(tiny("train.iterations=2"), a)
+    last = a / "checkpoints" / "last.pt"
+    p = TrainPy(tmp_path, tmp_path / "more_aircraft", f"resume={last}", "env.aircraft=7")  # meanwhile
+    same = train(tiny("train.iterations=3", f"resume={last}"), tmp_path / "same")
+    assert "the in-process simulator state is restored" in (tmp_path / "same" / "train.log").read_text()
+    b = tmp_path / "b"
+    result = train(tiny("+case=B", "train.iterations=3", f"resume={last}"), b)
+    assert same["iterations"] == result["iterations"] == 3 and result["case"] == "B"
+    log = (b / "train.log").read_text()
+    assert "resume starts fresh episodes: the env config differs from the checkpoint's in env.case" in log
+    assert "the in-process simulator state is restored" not in log
+    assert f"training d2mav_a on case B in {b}" in log
+
+    assert p.finish() == 2, p.stderr[-3000:]
+    lines = p.error_lines()
+    assert len(lines) == 1, p.stderr[-3000:]
+    assert "env.aircraft=6" in lines[0] and "asks for 7" in lines[0] and "init_from=" in lines[0], lines
+    assert "Traceback" not in p.stderr
+
+
+# ----- 8: bad input: one line, exit 2, before any work ---------------------------------------------------------
+BAD = [
+    ("algo.lr=-1", "error: algo.lr = -1.0: must be a positive number"),
+    ("algo.minibatch_size=0", "error: algo.minibatch_size = 0: must be a positive integer"),
+    ("algo.minibatch_size=1", "error: algo.minibatch_size = 1: must be at least 2 agent-steps"),
+    ("collector.steps=0", "error: collector.steps = 0: must be a positive integer"),
+    ("algo.epochs=0", "error: algo.epochs = 0: must be a positive integer"),
+    ("collector.parallel_episodes=0", "error: collector.parallel_episodes = 0: must be a positive integer"),
+    ("env.aircraft=abc", "error: Error merging override env.aircraft=abc"),
+    ("env.nope=1", "error: Could not override 'env.nope'"),
+    ("hydra.run.dir=<file>/run", "error: the run directory (hydra.run.dir) <file>/run cannot be created"),
+]
+
+
+def bad_args(tmp_path, bad):
+    """train.py's arguments for a bad value; a run that wrongly starts stops after one iteration."""
+    regular = tmp_path / "file.txt"
+    regular.write_text("not a folder\n")
+    run_dir = regular / "run" if bad.startswith("hydra.run.dir") else tmp_path / "run"
+    value = [] if "<file>" in bad else [bad]
+    return [*TINY, NO_EVAL, "train.iterations=1", f"hydra.run.dir={run_dir}", *value], run_dir
+
+
+@pytest.mark.parametrize("bad,want", BAD, ids=[b for b, _ in BAD])
+def test_bad_value_is_one_error_line_and_no_run_dir(tmp_path, monkeypatch, capsys, bad, want):
+    """train.py's own entry point (its `__main__` block) in this process: the preflight is the same code as in
+    a fresh process, without 3 s of imports each; test_bad_values_in_real_processes runs two for real."""
+    import runpy
+
+    args, run_dir = bad_args(tmp_path, bad)
+    monkeypatch.setattr(sys, "argv", ["train.py", *args])
+    with pytest.raises(SystemExit) as info:
+        runpy.run_path(str(ROOT / "train.py"), run_name="__main__")
+    out, err = capsys.readouterr()
+    assert info.value.code == 2, err
+    assert len(err.splitlines()) == 1, err  # one line: no traceback, no Hydra report
+    assert err.startswith(want.replace("<file>", str(tmp_path / "file.txt"))), err
+    assert not out and not run_dir.exists()
+    assert (tmp_path / "file.txt").read_text() == "not a folder\n"
+
+
+def test_bad_values_in_real_processes(tmp_path):
+    runs = []
+    for i, (bad, want) in enumerate(BAD[-2:]):  # an unknown key (Hydra), an unwritable folder
+        (tmp_path / str(i)).mkdir()
+        args, run_dir = bad_args(tmp_path / str(i), bad)
+        p = TrainPy(tmp_path, None, *args, name=f"bad{i}", raw=True)
+        runs.append((p, want.replace("<file>", str(tmp_path / str(i) / "file.txt")), run_dir))
+    for p, want, run_dir in runs:
+        assert p.finish() == 2, p.stderr[-3000:]
+        assert p.stderr.splitlines() == p.error_lines() and len(p.error_lines()) == 1, p.stderr[-3000:]
+        assert p.error_lines()[0].startswith(want), p.stderr
+        assert not p.stdout.strip() and not run_dir.exists()
+
+
+# ----- 9: disk full / read-only: WriteError naming the file, nothing partial, the previous last.pt kept --------
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS], ids=["disk_full", "read_only"])
+def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch, code):
+    import atc_torchrl.checkpoint as checkpoint
+
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last.pt"
+    attempts = []
+
+    def failing_save(obj, f, *args, **kwargs):  # a few bytes reach the disk, then it is full
+        attempts.append(Path(f))
+        with open(f, "wb") as fh:
+            fh.write(b"PK\x03\x04 torn")
+        raise OSError(code, {errno.ENOSPC: "No space left on device", errno.EROFS: "Read-only file system"}[code])
+
+    class FailAfterFirstCheckpoint(Hook):
+        before = None
+
+        def on_phase_end(self, trainer, phase, value):
+            if phase == "checkpoint" and self.before is None:
+                self.before = last.read_bytes()
+                monkeypatch.setattr(checkpoint.torch, "save", failing_save)
+
+    hook = FailAfterFirstCheckpoint()
+    with pytest.raises(WriteError) as info:
+        train(tiny("train.iterations=5", "checkpoint.every=1"), run, hooks=[hook])
+    msg = str(info.value)
+    assert str(last) in msg, msg
+    assert ("No space left" if code == errno.ENOSPC else "Read-only file system") in msg, msg
+    assert attempts == [last.with_name("last.pt.tmp")]  # the partial file was written, then removed
+    assert not list(run.rglob("*.tmp"))
+    assert last.read_bytes() == hook.before
+    assert load_checkpoint(last)["counters"]["iteration"] == 1
+
+
+# ----- 10: best.pt after resume --------------------------------------------------------------------------------
+class BestWatch(Hook):
+    """After every checkpoint phase: when best.pt was rewritten, the best score it records."""
+
+    def __init__(self, path: Path):
+        self.path, self.digest, self.scores = path, None, []
+
+    def on_phase_end(self, trainer, phase, value):
+        if phase != "checkpoint" or not self.path.is_file():
+            return
+        digest = hashlib.sha1(self.path.read_bytes()).hexdigest()
+        if digest != self.digest:
+            self.digest = digest
+            score = float(load_checkpoint(self.path)["counters"]["best_score"])
+            assert score == trainer.counters["best_score"]
+            self.scores.append(score)
+
+
+def test_resume_carries_the_best_score_and_best_pt_only_improves(tmp_path):
+    run = tmp_path / "run"
+    best, last = run / "checkpoints" / "best.pt", run / "checkpoints" / "last.pt"
+    watch = BestWatch(best)
+    train(tiny("convergence.window=3", "train.iterations=30", "checkpoint.every=0"), run, hooks=[watch])
+    assert watch.scores, "no best.pt was written: the test needs finished episodes"
+    saved = float(load_checkpoint(best)["counters"]["best_score"])
+    assert float(load_checkpoint(last)["counters"]["best_score"]) == saved == watch.scores[-1]
+    first_run = len(watch.scores)
+
+    trainer = Trainer(tiny("convergence.window=3", "train.iterations=60", "checkpoint.every=0", f"resume={last}"),
+                      run, hooks=[watch])  # the same run dir: the saved best.pt is the one to beat
+    try:
+        assert math.isfinite(trainer.counters["best_score"]) and trainer.counters["best_score"] == saved
+        trainer.run()
+    finally:
+        trainer.close()
+    assert all(a < b for a, b in zip(watch.scores, watch.scores[1:])), watch.scores  # rewritten only when higher
+    assert all(s > saved for s in watch.scores[first_run:]), (saved, watch.scores)
+
+
+# ----- 11: the run's log ---------------------------------------------------------------------------------------
+def test_train_log_holds_the_run_lines_without_logging_set_up(tmp_path):
+    log = logging.getLogger("atc_torchrl")
+    level = log.level
+    log.setLevel(logging.NOTSET)  # as a caller of train() that set no logging up (root: WARNING)
+    root = logging.getLogger().level
+    logging.getLogger().setLevel(logging.WARNING)
+    try:
+        train(tiny("train.iterations=1"), tmp_path / "run")
+        assert log.level == logging.NOTSET  # put back
+    finally:
+        log.setLevel(level)
+        logging.getLogger().setLevel(root)
+    text = (tmp_path / "run" / "train.log").read_text()
+    assert f"training d2mav_a on case A in {tmp_path / 'run'}" in text, text
+
+
+# ----- 12: reproducible runs with worker processes ---------------------------------------------------------------
+def test_multi_worker_runs_are_reproducible(tmp_path):
+    runs = {name: TrainPy(tmp_path, tmp_path / name, *WORKERS, "train.iterations=2", f"seed={seed}", name=name)
+            for name, seed in (("a", 0), ("b", 0), ("other", 1))}  # side by side: timing must not matter
+    for name, p in runs.items():
+        assert p.finish(timeout=300) == 0, (name, p.stderr[-3000:])
+    a, b, other = (load_checkpoint(tmp_path / n / "checkpoints" / "last.pt")["loss"] for n in ("a", "b", "other"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    assert any(not torch.equal(a[k], other[k]) for k in a if a[k].is_floating_point())
+
+
+# ----- 13: GAE bootstraps a truncated episode from its own last state ---------------------------------------------
+class FakeBody:
+    """V(obs) = 10 * obs[..., 0] + 1, written where the critic writes it."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, td):
+        self.calls.append(td.batch_size)
+        td.set(VALUE_KEY, 10 * td.get(OBS_KEY)[..., :1] + 1)
+        return td
+
+
+def test_a_truncated_episode_bootstraps_from_its_own_last_state():
+    """E=1, T=3, two aircraft slots. At t=0 the episode is truncated (time limit: done, not terminated) and a
+    new one starts at t=1; slot 1's aircraft left at t=0 (terminated: nothing to bootstrap)."""
+    E, T, M, K = 1, 3, 2, 2
+    x = torch.tensor([1.0, 2.0, 3.0])  # slot 0's observation at t = 0, 1, 2 (slot 1: x + 0.5)
+    x_next = torch.tensor([5.0, 3.0, 4.0])  # t=0: the truncated episode's final state, not t=1's first state
+
+    def obs(v):  # [E, T, M, 2]
+        per_slot = torch.stack([v, v + 0.5], dim=-1)
+        return torch.stack([per_slot, torch.zeros_like(per_slot)], dim=-1).unsqueeze(0)
+
+    def agents(v, **extra):
+        return TensorDict({
+            "observation": obs(v), "intruders": torch.zeros(E, T, M, K, 3),
+            "intruder_mask": torch.zeros(E, T, M, K, dtype=torch.bool), "mask": torch.ones(E, T, M, dtype=torch.bool),
+            **extra,
+        }, batch_size=[E, T, M])
+
+    flag = lambda rows: torch.tensor(rows, dtype=torch.bool).view(E, T, M, 1)  # noqa: E731
+    stored = 10 * obs(x)[..., :1] + 1  # V(s_t) written while collecting
+    reward = torch.tensor([[1.0, 0.5], [2.0, 0.25], [3.0, 0.75]]).view(E, T, M, 1)
+    truncated = torch.tensor([True, False, False]).view(E, T, 1)
+    batch = TensorDict({
+        "agents": agents(x, state_value=stored),
+        "next": TensorDict({
+            "agents": agents(x_next, reward=reward, done=flag([[1, 1], [0, 0], [0, 0]]),
+                             terminated=flag([[0, 1], [0, 0], [0, 0]])),
+            "truncated": truncated, "done": truncated.clone(), "terminated": torch.zeros(E, T, 1, dtype=torch.bool),
+        }, batch_size=[E, T]),
+    }, batch_size=[E, T])
+    body = FakeBody()
+    add_advantages(batch, body, gamma=0.9, lmbda=0.8)
+    # By hand, slot 0: V = 11, 21, 31; next V = V(5) = 51 (own last state), 31, V(4) = 41.
+    #   delta = 1 + .9*51 - 11 = 35.9 (episode ends: adv0 = delta0), 2 + .9*31 - 21 = 8.9, 3 + .9*41 - 31 = 8.9
+    #   adv = 35.9, 8.9 + .72 * 8.9 = 15.308, 8.9.  (Bootstrapping from the next episode's V(2) = 21: 8.9.)
+    # Slot 1: V = 16, 26, 36; terminated at t=0: adv0 = 0.5 - 16 = -15.5;
+    #   delta = .25 + .9*36 - 26 = 6.65, .75 + .9*46 - 36 = 6.15; adv = 6.65 + .72*6.15 = 11.078, 6.15.
+    expected = torch.tensor([[35.9, -15.5], [15.308, 11.078], [8.9, 6.15]]).view(E, T, M, 1)
+    torch.testing.assert_close(batch.get(ADV_KEY), expected, rtol=0, atol=1e-4)
+    torch.testing.assert_close(batch.get(TARGET_KEY), expected + stored, rtol=0, atol=1e-4)
+
+
+# ----- 14: the evaluation checks its output folder before playing ----------------------------------------------
+def test_evaluation_fails_on_an_uncreatable_out_folder_before_playing(tmp_path):
+    regular = tmp_path / "file.txt"
+    regular.write_text("x")
+    p = TrainPy(tmp_path, None, "policy=hold", f"out={regular / 'out'}", "episodes=2", "num_envs=2",
+                module="atc_torchrl.evaluate", name="eval")
+    assert p.finish() == 2, p.stderr[-3000:]
+    lines, err = p.error_lines(), p.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"error: cannot create the output folder {regular / 'out'}"), err
+    assert "Traceback" not in err
+    assert "eval:" not in err and "score" not in err, err  # no progress bar, no results table
+    assert not p.stdout.strip()  # no result JSON
+    assert regular.read_text() == "x"
