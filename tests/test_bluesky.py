@@ -1,9 +1,11 @@
 """The BlueSky backend (env.simulator = bluesky) and the fast backend checked against it.
 
 Parity: the same sector, arrivals and action sequence flown by both backends, for each case and both
-performance models, over whole 30-aircraft episodes. Stated tolerances: positions within 0.1 nm and speeds
-within 0.2 kt at every decision step (measured: 0.031 nm and 0.072 kt; the goal was under 1 nm), identical
-LOS pairs, and BlueSky's own conflict detection (3 nm zone) seeing the same LOS pairs.
+performance models, over whole episodes (one of the paper's size, 30 aircraft on case C; the others 8
+aircraft arriving every 3..5 steps, which crowds the routes: losses of separation in every one). Stated
+tolerances: positions within 0.1 nm and speeds within 0.2 kt at every decision step (measured: 0.031 nm and
+0.072 kt; the goal was under 1 nm), the same LOS pairs (by callsign), and BlueSky's own conflict detection
+(3 nm zone) seeing the same pairs.
 
 CI installs BlueSky and sets ATC_REQUIRE_BLUESKY=1, so a missing BlueSky fails there instead of skipping.
 """
@@ -43,9 +45,17 @@ def actions(env, generator):
     return TensorDict({"agents": TensorDict({"action": a}, [1, m])}, [1])
 
 
-def fly_both(case, performance, aircraft=30, seed=3):
+def pair_set(env, los_pairs=None) -> set[frozenset]:
+    """An episode's LOS pairs (the env's [M, M] i < j slot marks; default its state's) as callsign pairs, the
+    form of BlueSkySim.referee_pairs."""
+    los_pairs = env.state["los_pairs"][0] if los_pairs is None else los_pairs
+    acids = env.sim.commands.acids
+    return {frozenset((acids[i], acids[j])) for i, j in (los_pairs > 0).nonzero().tolist()}
+
+
+def fly_both(case, performance, aircraft=30, seed=3, **env_kw):
     """Step both backends with the same advisories until both episodes end; the largest differences."""
-    kw = dict(aircraft=aircraft, seed=seed, on_los="continue", performance=performance)
+    kw = dict(aircraft=aircraft, seed=seed, on_los="continue", performance=performance, **env_kw)
     envs = make_env(case, simulator="vector", **kw), make_env(case, simulator="bluesky", **kw)
     outs = [env.reset() for env in envs]
     g = torch.Generator().manual_seed(seed)
@@ -72,26 +82,36 @@ def fly_both(case, performance, aircraft=30, seed=3):
     return envs, outs, pos_err, speed_err, closest
 
 
-@pytest.mark.parametrize("performance", ["legacy", "openap"])
-@pytest.mark.parametrize("case", ["A", "B", "C"])
-def test_parity_whole_episode(case, performance):
-    (vec, blue), (out_v, out_b), pos_err, speed_err, closest = fly_both(case, performance)
+SMALL = dict(aircraft=8, arrival_min_s=36.0, arrival_max_s=60.0)  # 8 aircraft, 3..5-step gaps: ~100-240 steps
+FULL = dict(aircraft=30)  # the paper's episode: 30 aircraft, 15..30-step gaps (~500 steps)
+
+
+@pytest.mark.parametrize(
+    "case,performance,size",
+    [("A", "legacy", SMALL), ("A", "openap", SMALL), ("B", "legacy", SMALL), ("B", "openap", SMALL),
+     ("C", "legacy", FULL), ("C", "openap", SMALL)],
+    ids=["A-legacy-8", "A-openap-8", "B-legacy-8", "B-openap-8", "C-legacy-30", "C-openap-8"],
+)
+def test_parity_whole_episode(case, performance, size):
+    (vec, blue), (out_v, out_b), pos_err, speed_err, closest = fly_both(case, performance, **size)
     # A pair whose closest approach lies within the position tolerance of the minimum may be a LOS in one
     # backend only; every other pair must agree.
     los = vec.cfg.los_nm
-    borderline = ((closest - los).abs() < POS_TOL_NM).triu(1)
-    differ = vec.state["los_pairs"][0] != blue.state["los_pairs"][0]
+    borderline_mask = ((closest - los).abs() < POS_TOL_NM).triu(1)
+    borderline = pair_set(vec, borderline_mask.float())
+    fast, backend, referee = pair_set(vec), pair_set(blue), set(blue.sim.referee_pairs)
     n_los, n_ref = int(out_b["stats", "los_pairs"]), int(out_b["stats", "bluesky_los_pairs"])
-    print(f"case {case} {performance}: max position error {pos_err:.4f} nm, max speed error {speed_err:.4f} kt, "
-          f"LOS pairs {int(out_v['stats', 'los_pairs'])} fast / {n_los} bluesky backend / {n_ref} BlueSky CD, "
-          f"{int(borderline.sum())} borderline")
+    print(f"case {case} {performance} {size['aircraft']} aircraft: max position error {pos_err:.4f} nm, max speed "
+          f"error {speed_err:.4f} kt, LOS pairs {len(fast)} fast / {n_los} bluesky backend / {n_ref} BlueSky CD, "
+          f"{len(borderline)} borderline")
     assert pos_err < POS_TOL_NM
     assert speed_err < SPEED_TOL_KT
-    assert int(out_v["stats", "los_pairs"]) > 0  # the random advisories do make losses of separation to compare
-    assert not (differ & ~borderline).any()
+    assert len(fast) > 0  # the random advisories do make losses of separation to compare
+    assert int(out_v["stats", "los_pairs"]) == len(fast) and n_los == len(backend) and n_ref == len(referee)
+    assert (fast ^ backend) <= borderline, (sorted(map(sorted, fast ^ backend)), sorted(map(sorted, borderline)))
     assert abs(int(out_v["stats", "steps"]) - int(out_b["stats", "steps"])) <= 1
     # BlueSky's own conflict detection (1 s checks, 3 nm zone) referees the same pairs
-    assert abs(n_ref - n_los) <= int(borderline.sum())
+    assert (referee ^ backend) <= borderline, (sorted(map(sorted, referee ^ backend)), sorted(map(sorted, borderline)))
     assert blue.sim.bs.traf.ntraf == 0  # every aircraft left: deleted in BlueSky too
 
 
@@ -172,8 +192,9 @@ def replay(path, seconds):
 def test_exported_scenario_replays_in_bluesky(tmp_path):
     from atc_torchrl.evaluation.scenario_export import export_episode
 
-    kw = dict(aircraft=10, seed=4, on_los="continue")
-    path, stats = export_episode(make_env("B", **kw), RandomAdvisories(0), tmp_path / "fast.scn", "fast backend")
+    kw = dict(aircraft=10, seed=4, on_los="continue", arrival_min_s=36.0, arrival_max_s=60.0)  # ~100 steps
+    fast_env = make_env("B", **kw)
+    path, stats = export_episode(fast_env, RandomAdvisories(0), tmp_path / "fast.scn", "fast backend")
     text = open(path).read()
     assert text.count(" CRE AC") == 0 and text.count(">CRE AC") == 10 and text.count(">DEL AC") == 10
     assert ">IMPL PERFBASE LEGACY" in text and ">ZONER 3" in text
@@ -184,10 +205,11 @@ def test_exported_scenario_replays_in_bluesky(tmp_path):
     # conflict detection sees the LOS pairs the fast backend counted.
     sim = replay(path, (stats["steps"] + 1) * 12.0)
     assert sim.bs.traf.ntraf == 0
-    assert len(sim.referee_pairs) == stats["los_pairs"]
+    fast_pairs = pair_set(fast_env)
+    assert len(fast_pairs) == stats["los_pairs"] and sim.referee_pairs == fast_pairs
     # The BlueSky backend's own log of the same episode holds the same commands (hold CAS up to rounding).
-    path_b, stats_b = export_episode(make_env("B", simulator="bluesky", **kw), RandomAdvisories(0),
-                                     tmp_path / "blue.scn")
+    blue_env = make_env("B", simulator="bluesky", **kw)
+    path_b, stats_b = export_episode(blue_env, RandomAdvisories(0), tmp_path / "blue.scn")
     fast = [line for line in text.splitlines() if not line.startswith("#")]
     blue = [line for line in open(path_b).read().splitlines() if not line.startswith("#")]
     assert len(fast) == len(blue)
@@ -198,17 +220,29 @@ def test_exported_scenario_replays_in_bluesky(tmp_path):
         else:
             assert f == b
     assert stats_b["los_pairs"] == stats["los_pairs"] and stats_b["score"] == stats["score"]
+    assert pair_set(blue_env) == blue_env.sim.referee_pairs == fast_pairs
 
 
 def test_referee_agrees_when_aircraft_are_removed_on_los():
     """on_los=remove deletes an aircraft at the end of the step it lost separation in: BlueSky's CD must
-    still see that step's final positions (it runs before each move), so its count matches the project's."""
-    from atc_torchrl.evaluation.rollout import play
+    still see that step's final positions (it runs before each move), so it names the same pairs and the same
+    aircraft as the project's count. A crowded case C episode (12 aircraft, 3..5-step gaps), random advisories."""
     from atc_torchrl.models import RandomPolicy
 
-    r = play(make_env("C", simulator="bluesky", aircraft=30, seed=7), RandomPolicy(seed=1), episodes=2, progress=False)
-    assert sum(r["los_pairs"]) >= 10
-    assert r["bluesky_los_pairs"] == r["los_pairs"] and r["bluesky_los_aircraft"] == r["los_aircraft"]
+    env = make_env("C", simulator="bluesky", aircraft=12, seed=7, arrival_min_s=36.0, arrival_max_s=60.0)
+    policy = RandomPolicy(seed=1)
+    td = env.reset()
+    while not bool(td["done"]):
+        td = env.step(policy(td))["next"]
+    pairs, referee = pair_set(env), set(env.sim.referee_pairs)
+    acids = env.sim.commands.acids
+    in_los = {acids[k] for k in env.state["los"][0].nonzero().squeeze(-1).tolist()}
+    assert len(pairs) >= 4, pairs
+    assert referee == pairs, (sorted(map(sorted, referee ^ pairs)))
+    assert set().union(*referee) == in_los
+    assert int(td["stats", "los_pairs"]) == int(td["stats", "bluesky_los_pairs"]) == len(pairs)
+    assert int(td["stats", "bluesky_los_aircraft"]) == int(td["stats", "los_aircraft"]) == len(in_los)
+    assert env.sim.bs.traf.ntraf == 0
 
 
 def sabotaged_env():
@@ -251,6 +285,14 @@ def test_calibration_matches_the_fast_backend(capsys, monkeypatch):
         import calibrate_bluesky
     finally:
         sys.path.pop(0)
+    measured, measure = {}, calibrate_bluesky.measure  # each model flown once; the second check reuses it
+
+    def measure_once(model):
+        if model not in measured:
+            measured[model] = measure(model)
+        return measured[model]
+
+    monkeypatch.setattr(calibrate_bluesky, "measure", measure_once)
     assert calibrate_bluesky.main([]) == 0
     table = capsys.readouterr().out
     assert table.count("| ok |") == 14 and "OFF" not in table

@@ -357,6 +357,19 @@ def _check_separation(env, td, before, after):
             np.testing.assert_array_equal(after[b, end]["los_pairs"].numpy() > 0, pairs)
 
 
+@pytest.mark.parametrize("psi", [PSI, 0.25])
+def test_speed_change_penalty_is_psi(psi):
+    """Aircraft far apart (case B's route starts, 68-116 nm): the reward is exactly -psi for a speed change
+    and 0 for hold, the paper's psi = 0.001 by default (the brute-force test above checks it at 1e-5 in traffic)."""
+    env = make_env("B", num_envs=1, aircraft=3, **({} if psi == PSI else {"reward": {"psi": psi}}))
+    env.reset()
+    d = torch.cdist(env.state["pos"][0], env.state["pos"][0])
+    assert env.active.all() and float(d[~torch.eye(3, dtype=torch.bool)].min()) > 6 * RADIUS_NM
+    out = env.step(action_td(env, torch.tensor([[DEC, HOLD, ACC]])))["next"]
+    torch.testing.assert_close(out["agents", "reward"].squeeze(-1), torch.tensor([[-psi, 0.0, -psi]]), rtol=0, atol=1e-7)
+    assert int(out["stats", "speed_changes"]) == 2
+
+
 def test_separation_vs_brute_force_case_b(rollout_b):
     _check_separation(*rollout_b)
 
@@ -756,12 +769,28 @@ def test_overflow_counts_the_reset_observation():
 
 
 def test_initial_speed_within_commanded_range():
-    try:
-        env = make_env("B", aircraft=3, dynamics={"cas_min_kt": 100.0, "cas_init_kt": 120.0})
-    except ConfigError:
-        return
+    """A slow initial speed is valid when "decelerate" commands a slower one: the aircraft start at it, and
+    decelerating brings them down to the commanded floor and no further."""
+    env = make_env("B", aircraft=3, dynamics={"cas_min_kt": 100.0, "cas_decel_target_kt": 110.0, "cas_init_kt": 120.0})
+    dyn = env.dynamics
+    assert dyn.cas(dyn.tas_min) == pytest.approx(110.0, abs=1e-6) and dyn.tas_min < dyn.tas_init < dyn.tas_max
     env.reset()
-    assert (env.state["v"] >= env.dynamics.tas_min - 1e-3).all()
+    assert env.active.all()  # case B's three routes: one aircraft each at t = 0
+    torch.testing.assert_close(env.state["v"], torch.full_like(env.state["v"], dyn.tas_init))
+    lowest = env.state["v"].clone()
+    dec = action_td(env, torch.full((1, 3), DEC, dtype=torch.long))
+    for _ in range(3):  # (tas_init - tas_min) / (0.972 kt/s * 12 s) < 2 steps
+        env.step(dec)
+        assert (env.state["v"] >= dyn.tas_min - 1e-3).all() and (env.state["v"] <= lowest).all()
+        lowest = env.state["v"].clone()
+    torch.testing.assert_close(env.state["v"], torch.full_like(env.state["v"], dyn.tas_min))
+
+
+def test_initial_speed_below_commanded_range_is_a_config_error():
+    """cas_init_kt under the "decelerate" target (156 kt) cannot be flown: one ConfigError naming the field."""
+    with pytest.raises(ConfigError, match=r"cas_init_kt = 120") as err:
+        make_env("B", aircraft=3, dynamics={"cas_min_kt": 100.0, "cas_init_kt": 120.0})
+    assert "156" in str(err.value), err.value  # the reachable range it names starts at the decelerate target
 
 
 def test_step_output_does_not_alias_the_state():

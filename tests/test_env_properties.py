@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 
+import pytest
 import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
@@ -100,6 +101,12 @@ def test_kinematics_and_slots(seed, action_seed, case, performance, mode, steps)
         assert (dv.abs() <= rate_max * dt + eps).all()
         assert (dv[active & (action == HOLD)] == 0).all() and (after["acc"][active & (action == HOLD)] == 0).all()
         assert (dv[active & (action == ACC)] >= 0).all() and (dv[active & (action == DEC)] <= 0).all()
+        # ... and they act: accelerate / decelerate change the speed by at least the model's smallest rate over
+        # the step, unless the target speed comes first (an env that flies every advisory as hold fails here)
+        least = torch.full_like(dv, rate_min * dt)
+        up, down = active & (action == ACC), active & (action == DEC)
+        assert (dv[up] >= torch.minimum(least, dyn.tas_max - before["v"])[up] - eps).all()
+        assert (-dv[down] >= torch.minimum(least, before["v"] - dyn.tas_min)[down] - eps).all()
         acc = after["acc"]
         if dyn.rate_profile:  # OpenAP: a speed-dependent rate, the same both ways
             legal = (acc == 0) | ((acc.abs() >= rate_min - 1e-4) & (acc.abs() <= rate_max + 1e-4))
@@ -188,24 +195,95 @@ def test_draw_arrivals(data, aircraft, min_gap, extra, seed):
         assert set(last) == set(range(min(nr, aircraft)))
 
 
-def test_gap_steps_of_the_paper():
-    assert arrival_gap_steps(180.0, 360.0, 12.0) == (15, 30)
-    env = make_env("C", num_envs=4, aircraft=30)
-    env.reset()
-    for b in range(4):
-        arrival, route = env.state["arrival"][b], env.state["route"][b]
-        for r in route.unique().tolist():
-            gaps = arrival[route == r].diff()
-            assert ((gaps >= 15) & (gaps <= 30)).all()
-    assert env.state["arrival"].shape == (4, 30)
+# Upper 0.1% points of the chi-square distribution (scipy.stats.chi2.isf(0.001, df); checked against scipy below
+# when it is installed). The draws are seeded, so a correct scheduler passes every run; a biased one (an
+# off-by-one that never draws the longest gap, a sector favoured 80/10/10) exceeds them many times over.
+CHI2_CRITICAL_0001 = {2: 13.816, 15: 37.697}
 
 
-def test_case_d_draws_every_sector():
-    env = make_env("D", num_envs=40, aircraft=4, seed=3, **SHORT)
+def chi_square(counts, expected):
+    counts, expected = torch.as_tensor(counts, dtype=torch.float64), torch.as_tensor(expected, dtype=torch.float64)
+    return float(((counts - expected) ** 2 / expected).sum())
+
+
+def test_chi_square_critical_values():
+    chi2 = pytest.importorskip("scipy.stats").chi2
+    for df, crit in CHI2_CRITICAL_0001.items():
+        assert chi2.isf(0.001, df) == pytest.approx(crit, abs=1e-3)
+    assert chi_square([10, 20, 30], [20, 20, 20]) == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("arrival_s,gaps_expected", [((180.0, 360.0), (15, 30)), ((36.0, 60.0), (3, 5))])
+def test_arrival_gaps_are_uniform_over_the_whole_range(arrival_s, gaps_expected):
+    """Per-route inter-arrival times are uniform over gap_min..gap_max steps, both ends included (the
+    paper's 3..6 min = 15..30 steps, and the tests' 3..5): over 400 case-C episodes of 30 aircraft both
+    bounds occur and a chi-square test of uniformity passes.
+
+    Only each route's first j gaps are counted, j the largest with routes * (1 + j * gap_max // gap_min) <=
+    aircraft: those arrivals are among the episode's whatever the draws. Later ones are taken only while early
+    enough, which favours short gaps (the scheduler keeps the earliest `aircraft` arrivals)."""
+    assert arrival_gap_steps(*arrival_s, 12.0) == gaps_expected
+    n, aircraft = 400, 30
+    env = make_env("C", num_envs=n, aircraft=aircraft, seed=5, arrival_min_s=arrival_s[0],
+                   arrival_max_s=arrival_s[1], compile=False)
     env.reset()
-    assert set(env.state["sector"].tolist()) == {0, 1, 2}
+    gmin, gmax = env.gap_min, env.gap_max
+    assert (gmin, gmax) == gaps_expected
+    routes = 3
+    j = max(k for k in range(1, aircraft) if routes * (1 + k * gmax // gmin) <= aircraft)
+    arrival, route = env.state["arrival"], env.state["route"]
+    assert arrival.shape == (n, aircraft)
+    gaps = []
+    for b in range(n):
+        for r in range(routes):
+            g = arrival[b][route[b] == r].diff()
+            assert ((g >= gmin) & (g <= gmax)).all(), (b, r, g)  # every gap of the episode within bounds
+            assert g.numel() >= j
+            gaps.append(g[:j])
+    gaps = torch.cat(gaps)
+    counts = torch.bincount(gaps - gmin, minlength=gmax - gmin + 1)
+    assert counts.numel() == gmax - gmin + 1
+    assert counts[0] > 0 and counts[-1] > 0, f"both bounds must occur: counts {counts.tolist()}"
+    expected = gaps.numel() / counts.numel()
+    assert expected >= 100  # enough draws per value for the chi-square approximation and for power
+    stat = chi_square(counts, torch.full_like(counts, expected, dtype=torch.float64))
+    assert stat < CHI2_CRITICAL_0001[gmax - gmin], (stat, counts.tolist())
+
+
+def test_case_d_draws_every_sector_equally_often():
+    """Case D flies A, B or C, uniformly: 3000 episodes, chi-square test of the three frequencies."""
+    n = 3000
+    env = make_env("D", num_envs=n, aircraft=4, seed=3, compile=False, **SHORT)
+    env.reset()
+    counts = torch.bincount(env.state["sector"], minlength=3)
+    assert counts.numel() == 3 and (counts > 0).all()
+    stat = chi_square(counts, [n / 3] * 3)
+    assert stat < CHI2_CRITICAL_0001[2], (stat, counts.tolist())
     routes = env.sectors.num_routes[env.state["sector"]]
     assert torch.equal((env.state["arrival"] == 0).sum(-1), routes.clamp(max=4))
+
+
+@pytest.mark.parametrize("performance", ["legacy", "openap"])
+def test_accelerate_and_decelerate_change_the_speed(performance):
+    """From the initial speed, 3 steps (36 s) of accelerate / decelerate end at least 0.5 m/s^2 x 36 s =
+    35.0 kt faster / slower than hold (both models' smallest rate; neither reaches its target that soon),
+    and fly farther / shorter; hold keeps the initial speed."""
+    env = make_env("B", num_envs=3, aircraft=3, performance=performance, **SHORT)  # env 0 holds, 1 slows, 2 speeds up
+    dyn = env.dynamics
+    env.reset()
+    assert env.active.all()
+    action = torch.tensor([HOLD, DEC, ACC]).view(3, 1).expand(3, 3)
+    td = TensorDict({"agents": TensorDict({"action": action.clone()}, [3, 3])}, [3])
+    for _ in range(3):
+        env.step(td)
+    v, s = env.state["v"], env.state["s"]
+    least = 0.5 / (1852.0 / 3600.0) * 36.0  # kt (1 kt = 1852 m / 3600 s)
+    assert least == pytest.approx(35.0, abs=0.02) and dyn.rate_range_kts[0] * 36.0 >= least - 1e-6
+    torch.testing.assert_close(v[0], torch.full((3,), dyn.tas_init))
+    assert (v[2] - v[0] >= least - 1e-3).all(), (v, least)
+    assert (v[0] - v[1] >= least - 1e-3).all(), (v, least)
+    assert (v[2] < dyn.tas_max).all() and (v[1] > dyn.tas_min).all()  # still accelerating / decelerating
+    assert (s[2] > s[0]).all() and (s[0] > s[1]).all()
 
 
 def test_hold_keeps_initial_speed_and_accelerate_reaches_the_target():

@@ -2,12 +2,12 @@
 network rebuilt from the checkpoint equals the trained actor, and one clear error (exit code 2) for a bad
 checkpoint or argument."""
 
+import csv
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -40,13 +40,41 @@ def checkpoint(tmp_path_factory):
 
     overrides = ["model.enc_dim=16", "model.hidden_dim=32", "env.aircraft=4", "env.arrival_min_s=36",
                  "env.arrival_max_s=60", "env.compile=false", "collector.parallel_episodes=4", "collector.steps=16",
-                 "train.iterations=1", "train.episodes=null", "logger.wandb.enabled=false", "threads=1", "seed=3"]
+                 "train.iterations=1", "train.episodes=null", "train.eval_episodes=0", "logger.wandb.enabled=false",
+                 "threads=1", "seed=3"]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = OmegaConf.to_container(compose("config", overrides=overrides), resolve=True)
     run_dir = tmp_path_factory.mktemp("run")
     result = train(cfg, run_dir)
     torch.set_num_threads(1)
     return Path(result["checkpoint"])
+
+
+def check_against_episodes_csv(r: dict, out: Path) -> list[int]:
+    """The summary's score statistics recomputed with numpy from the per-episode scores in episodes.csv;
+    the per-episode rates from its other columns."""
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    assert len(rows) == r["episodes"] and [int(x["episode"]) for x in rows] == list(range(len(rows)))
+    score = np.array([int(x["score"]) for x in rows], dtype=np.float64)
+    assert r["score_mean"] == pytest.approx(np.mean(score), abs=5e-5)
+    assert r["score_std"] == pytest.approx(np.std(score, ddof=1), abs=5e-5)
+    assert r["score_median"] == pytest.approx(np.median(score), abs=1e-9)
+    for key in ("los_aircraft", "los_pairs"):
+        assert r[f"{key}_per_episode"] == pytest.approx(np.mean([int(x[key]) for x in rows]), abs=5e-5), key
+    assert all(int(x["aircraft"]) == r["aircraft"] for x in rows)
+    return sorted(score.astype(int).tolist())
+
+
+def test_summary_statistics_match_numpy(tmp_path, capsys):
+    """Mean, sample std (ddof=1) and median of an even number of episodes whose two middle scores differ
+    (the median is their mean, not the lower one)."""
+    out = tmp_path / "random"
+    rc, r, _ = _run(["policy=random", "aircraft=4", "episodes=6", "num_envs=2", "seed=3", *SHORT, f"out={out}",
+                     "progress=false"], capsys)
+    assert rc == 0 and r["episodes"] == 6
+    scores = check_against_episodes_csv(r, out)
+    assert scores[2] != scores[3], scores  # the test needs a median between two different scores
+    assert len(set(scores)) > 1 and r["score_std"] > 0
 
 
 def test_hold_policy(tmp_path, capsys):
@@ -60,6 +88,7 @@ def test_hold_policy(tmp_path, capsys):
     assert 0 <= r["score_mean"] <= 4 and r["los_pairs_per_episode"] >= 0
     assert json.loads((out / "result.json").read_text()) == r
     assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 6
+    check_against_episodes_csv(r, out)
 
 
 def test_checkpoint_greedy_is_deterministic(checkpoint, tmp_path, capsys):
@@ -75,6 +104,7 @@ def test_checkpoint_greedy_is_deterministic(checkpoint, tmp_path, capsys):
             "agent_steps", "eval_seed")
     assert {k: a[k] for k in same} == {k: b[k] for k in same}
     assert (tmp_path / "a" / "episodes.csv").read_text() == (tmp_path / "b" / "episodes.csv").read_text()
+    check_against_episodes_csv(a, tmp_path / "a")
     # The default directory is <run dir>/eval/<case>_<aircraft>/; overrides apply on top of the checkpoint's env.
     rc, c, _ = _run([f"checkpoint={checkpoint}", "episodes=2", "num_envs=2", "aircraft=3", "greedy=false",
                      "progress=false"], capsys)
@@ -128,14 +158,18 @@ def test_argument_errors(capsys, tmp_path):
         assert "Traceback" not in err and "evaluating" not in err, (argv, err)  # fails before any work
 
 
-def test_corrupt_checkpoint_exit_code(tmp_path):
+def test_corrupt_checkpoint_exit_code(tmp_path, capsys, monkeypatch):
+    """A file of random bytes: exit code 2 and one `error: checkpoint ... corrupt` line, nothing on stdout (here
+    in-process; tests/test_faults.py runs `python -m atc_torchrl.evaluate` on a bad checkpoint for real)."""
     bad = tmp_path / "last.pt"
     bad.write_bytes(os.urandom(2048))
-    p = subprocess.run([sys.executable, "-m", "atc_torchrl.evaluate", f"checkpoint={bad}"], capture_output=True,
-                       text=True, cwd=tmp_path, timeout=120)
-    assert p.returncode == 2, p.stderr
-    assert p.stderr.strip().splitlines()[-1].startswith("error: checkpoint") and "corrupt" in p.stderr
-    assert "Traceback" not in p.stderr and p.stdout == ""
+    monkeypatch.chdir(tmp_path)
+    rc = main([f"checkpoint={bad}"])
+    out, err = capsys.readouterr()
+    assert rc == 2, err
+    assert err.strip().splitlines()[-1].startswith("error: checkpoint") and "corrupt" in err
+    assert "Traceback" not in err and out == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]  # nothing written
 
 
 def test_checkpoint_in_worker_processes(checkpoint, tmp_path, capsys):
@@ -145,3 +179,4 @@ def test_checkpoint_in_worker_processes(checkpoint, tmp_path, capsys):
     assert rc == 0 and r["episodes"] == 5 and r["workers"] == 2
     assert sum(r["action_counts"].values()) == r["agent_steps"] > 0
     assert len((tmp_path / "w" / "episodes.csv").read_text().splitlines()) == 1 + 5
+    check_against_episodes_csv(r, tmp_path / "w")  # the two workers' episodes, gathered

@@ -1,30 +1,44 @@
-"""A learning test that can fail: on a small crossing case, PPO must beat the always-hold policy clearly.
+"""A learning test that can fail: on a small crossing case, PPO must beat always-hold and random clearly.
 
 tests/data/cross.yaml: two 60 nm routes crossing at 90 deg at their midpoints; the first aircraft of each
 route enter together at t = 0 at (nearly) the same distance from the crossing, so holding speed always loses
-that pair; a policy that learns to split their speeds saves it. PPO first falls into "hold everything"
-(scores near 0 around iteration 30-50 here) and escapes it by iteration ~70; 120 iterations leave margin.
+that pair (score 0 of 2); a policy that splits their speeds saves it (score 2).
+
+Measured on this case (64 evaluation episodes, eval seed 1): always-hold 0.0; uniform random 0.31 / 0.47 /
+0.44 (action seeds 0, 1, 2); the trained policy after 60 iterations with entropy_coef 0.03 (which keeps PPO
+out of "hold everything", where it stayed for 120 iterations at 1e-4 with some seeds), sampled from its
+logits: 2.0, 2.0, 1.97, 2.0, 1.97, 2.0, 2.0, 1.84 for training seeds 0..7 (14-16 s of training each). The
+greedy (argmax) policy scores 0 or 2 depending on the seed: both aircraft of the symmetric pair may get the
+same argmax, so the learnt split is in the sampling; the sampled policy is the one PPO optimises and plays.
+Thresholds: trained >= 1.5, and >= random + 1.0; random < 1.0 and hold < 0.5 (floors that make them mean it).
 """
 
 from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
 from atc_torchrl.evaluation.evaluate import evaluate_policy
 from atc_torchrl.evaluation.rollout import ConstantPolicy, LogitsPolicy
+from atc_torchrl.models import RandomPolicy
 from atc_torchrl.training.trainer import train
 from tests.test_training import ROOT, config
 
 CASE = [
     f"env.case={ROOT / 'tests' / 'data' / 'cross.yaml'}", "env.aircraft=2", "env.arrival_min_s=180",
     "env.arrival_max_s=360", "collector.parallel_episodes=32", "collector.steps=32", "model.enc_dim=32",
-    "model.hidden_dim=64", "algo.lr=1e-3", "algo.minibatch_size=512", "algo.epochs=4",
+    "model.hidden_dim=64", "algo.lr=1e-3", "algo.minibatch_size=512", "algo.epochs=4", "algo.entropy_coef=0.03",
 ]
 
 
-def test_ppo_beats_always_hold_on_a_small_crossing(tmp_path):
-    cfg = config(*CASE, "train.iterations=120", "train.episodes=null")
+def test_ppo_beats_always_hold_and_random_on_a_small_crossing(tmp_path):
+    cfg = config(*CASE, "train.iterations=60", "train.episodes=null")
     train(cfg, tmp_path)
-    policy = LogitsPolicy(network_from_checkpoint(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")[0])
+    net = network_from_checkpoint(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")[0]
     env_cfg = dict(cfg["env"], compile=False)
-    trained, _ = evaluate_policy(policy, env_cfg, episodes=64, num_envs=32, seed=1, progress=False)
-    hold, _ = evaluate_policy(ConstantPolicy(1), env_cfg, episodes=64, num_envs=32, seed=1, progress=False)
-    assert hold["score_mean"] < 0.5  # the floor: holding loses the first pair almost always
-    assert trained["score_mean"] >= hold["score_mean"] + 1.0, (trained["score_mean"], hold["score_mean"])
+
+    def score(policy):
+        return evaluate_policy(policy, env_cfg, episodes=64, num_envs=32, seed=1, progress=False)[0]["score_mean"]
+
+    trained = score(LogitsPolicy(net, greedy=False, seed=0))
+    hold, random = score(ConstantPolicy(1)), score(RandomPolicy(seed=0))
+    assert hold < 0.5, hold  # the floor: holding loses the first pair almost always
+    assert random < 1.0, random  # random advisories split the pair now and then
+    assert trained >= 1.5, (trained, random, hold)  # the trained policy saves it in most episodes
+    assert trained >= random + 1.0 and trained >= hold + 1.0, (trained, random, hold)
