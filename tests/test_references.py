@@ -405,16 +405,7 @@ def test_episode_tracker_convergence_random_batches(seed):
     seq[:3] = [0, 0, 0]
     want = _brute_convergence(seq, aircraft, window)
     tracker = EpisodeTracker(aircraft=aircraft, window=window)
-    pos = 0
-    for e, t, count in [(3, 4, 7), (2, 5, 9), (4, 4, 14)]:
-        cells = sorted(((c % t), (c // t)) for c in rng.choice(e * t, size=count, replace=False))
-        done = np.zeros((e, t), bool)
-        ends = {}
-        for (ti, ei) in cells:
-            done[ei, ti] = True
-            ends[(ei, ti)] = seq[pos]
-            pos += 1
-        tracker.add(_done_batch(done, ends))
+    _feed(tracker, seq, [(3, 4, 7), (2, 5, 9), (4, 4, 14)], rng)
     assert tracker.stats["score"] == seq
     assert tracker.converged_at == want
     np.testing.assert_allclose(tracker.rolling(), np.mean(seq[-window:]))
@@ -482,6 +473,23 @@ def test_separation_reward_worked_numbers():
     np.testing.assert_allclose(got32.double().numpy(), [r for _, r in REWARD_TABLE], rtol=0, atol=1e-6)
 
 
+def _placed(route, s):
+    """A case-A env whose aircraft fly the given routes [E, 2] at distances s [E, 2], all active at t = 0."""
+    e = len(route)
+    env = make_env(case="A", num_envs=e, aircraft=2, seed=0, compile=False)
+    env.reset()
+    st = env.state
+    st["route"], st["s"] = torch.tensor(route), torch.tensor(s)
+    st["v"] = torch.full((e, 2), env.dynamics.tas_init)
+    st["acc"] = torch.zeros(e, 2)
+    st["arrival"] = torch.zeros(e, 2, dtype=torch.long)
+    st["entered"] = torch.ones(e, 2, dtype=torch.bool)
+    for k in ("left", "los", "success"):
+        st[k] = torch.zeros(e, 2, dtype=torch.bool)
+    st["pos"] = env.sectors.locate(st["route"], st["s"])
+    return env, st
+
+
 def test_env_step_reward_with_speed_change_penalty():
     """Two aircraft placed by hand in each of 2 episodes on case A (straight routes):
     episode 0: one on each route's first point (about 35 nm apart: R(s) = 0); slot 0 decelerates, slot 1
@@ -489,18 +497,7 @@ def test_env_step_reward_with_speed_change_penalty():
     episode 1: both on route 0, 5 nm apart; the trailing one (slot 0) decelerates, the leader holds at the
                same speed, so the gap only grows and the closest approach is 5 nm: R(s) = -0.1 + 0.05*0.5 =
                -0.075 each -> rewards -0.076, -0.075."""
-    env = make_env(case="A", num_envs=2, aircraft=2, seed=0, compile=False)
-    env.reset()
-    st = env.state
-    st["route"] = torch.tensor([[0, 1], [0, 0]])
-    st["s"] = torch.tensor([[0.0, 0.0], [20.0, 25.0]])
-    st["v"] = torch.full((2, 2), env.dynamics.tas_init)
-    st["acc"] = torch.zeros(2, 2)
-    st["arrival"] = torch.zeros(2, 2, dtype=torch.long)
-    st["entered"] = torch.ones(2, 2, dtype=torch.bool)
-    for k in ("left", "los", "success"):
-        st[k] = torch.zeros(2, 2, dtype=torch.bool)
-    st["pos"] = env.sectors.locate(st["route"], st["s"])
+    env, st = _placed([[0, 1], [0, 0]], [[0.0, 0.0], [20.0, 25.0]])
     gap = (st["pos"][1, 0] - st["pos"][1, 1]).norm()
     assert abs(float(gap) - 5.0) < 1e-4 and float((st["pos"][0, 0] - st["pos"][0, 1]).norm()) > 30.0
     td = TensorDict(agents=TensorDict(action=torch.tensor([[DECELERATE, HOLD], [DECELERATE, HOLD]]), batch_size=[2, 2]),
@@ -510,18 +507,7 @@ def test_env_step_reward_with_speed_change_penalty():
     np.testing.assert_allclose(reward, [[-0.001, 0.0], [-0.076, -0.075]], rtol=0, atol=1e-6)
     assert int(env.state["speed_changes"][0]) == 1 and int(env.state["speed_changes"][1]) == 1
     # accelerating is a speed change too; holding twice is not
-    env2 = make_env(case="A", num_envs=1, aircraft=2, seed=0, compile=False)
-    env2.reset()
-    st = env2.state
-    st["route"] = torch.tensor([[0, 1]])
-    st["s"] = torch.zeros(1, 2)
-    st["v"] = torch.full((1, 2), env2.dynamics.tas_init)
-    st["acc"] = torch.zeros(1, 2)
-    st["arrival"] = torch.zeros(1, 2, dtype=torch.long)
-    st["entered"] = torch.ones(1, 2, dtype=torch.bool)
-    for k in ("left", "los", "success"):
-        st[k] = torch.zeros(1, 2, dtype=torch.bool)
-    st["pos"] = env2.sectors.locate(st["route"], st["s"])
+    env2, st = _placed([[0, 1]], [[0.0, 0.0]])
     td = TensorDict(agents=TensorDict(action=torch.tensor([[ACCELERATE, HOLD]]), batch_size=[1, 2]), batch_size=[1])
     reward = env2.step(td).get(("next", "agents", "reward")).squeeze(-1).double().numpy()
     np.testing.assert_allclose(reward, [[-0.001, 0.0]], rtol=0, atol=1e-6)

@@ -187,16 +187,15 @@ class ATCEnv(EnvBase):
 
     # ----- TorchRL hooks -----------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        try:
-            return self._reset_episodes(tensordict)
-        except ConfigError:
-            raise
-        except Exception as exc:
-            raise self._failure(exc) from exc
+        return self._guarded(self._reset_episodes, tensordict)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._guarded(self._step_episodes, tensordict)
+
+    def _guarded(self, fn, tensordict):
+        """A failure inside the scenario or the simulator becomes one SimulatorError naming the episode."""
         try:
-            return self._step_episodes(tensordict)
+            return fn(tensordict)
         except ConfigError:
             raise
         except Exception as exc:
