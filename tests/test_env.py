@@ -815,3 +815,15 @@ def test_step_and_maybe_reset_keeps_final_agent_done():
             finished += 1
             assert full["next", "agents", "done"][done].all(), "every slot of a finished episode is done"
     assert finished
+
+
+def test_observe_is_the_current_observation_without_side_effects():
+    env = make_env("C", num_envs=2, aircraft=6, seed=3, compile=False, **SHORT)
+    td = env.reset()
+    for _ in range(20):
+        td = env.step(td.update(hold(env)))["next"]
+    overflow = env.state["intruder_overflow"].clone()
+    obs = env.observe()
+    for key in ("observation", "intruders", "intruder_mask", "mask", "position"):
+        assert torch.equal(obs["agents", key], td["agents", key]), key
+    assert torch.equal(env.state["intruder_overflow"], overflow)  # nothing counted twice

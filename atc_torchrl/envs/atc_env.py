@@ -273,6 +273,12 @@ class ATCEnv(EnvBase):
         under = (dpair < self.cfg.los_nm).to(dpair.dtype).triu(1)
         return dpair.amin(-1), torch.maximum(los_pairs, under)
 
+    def observe(self) -> TensorDict:
+        """The observation of the traffic as it is now, with no side effect: what a policy needs to advise a
+        live sector (intruder selection, features, masks), e.g. between steps or for a latency benchmark."""
+        none = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        return self._observe(none, count_overflow=False)
+
     def _observe(self, episode_done, truncated=None, count_overflow=True) -> TensorDict:
         """The observation, done flags and statistics of the current state (fresh tensors, never views)."""
         cfg, st = self.cfg, self.state
