@@ -66,14 +66,17 @@ class ModelConfig:
 class AlgoConfig:
     """PPO. The paper's values unless marked "ours" (the paper gives none; docs/reference/paper_results.yaml)."""
 
-    lr: float = 1.0e-4
+    # ours: 1e-3 with 4 epochs; the paper's 1e-4 with 2 epochs moved the policy too little per update (KL ~6e-4,
+    # clip fraction ~0) and sat on the hold-everything plateau; case A then converged at episode 395, not
+    # ~3,900 (docs/tuning.md)
+    lr: float = 1.0e-3
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2
     entropy_coef: float = 1.0e-4
     critic_coef: float = 0.5  # ours: 1.0 destabilised case A after ~900 episodes (README, Results)
     critic_loss: str = "l2"  # the paper's squared advantage (torchrl defaults to smooth_l1)
-    epochs: int = 2  # ours: 4 epochs collapsed on case A; 2 reached 29.8 in 2,068 episodes
+    epochs: int = 4  # ours (docs/tuning.md); with critic_coef 1.0, 4 epochs had collapsed on case A
     minibatch_size: int = 4096  # ours: agent-steps per minibatch
     max_grad_norm: float = 1.0  # ours
     bf16: bool = False  # bfloat16 autocast for the network in the update (ours)

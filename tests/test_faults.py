@@ -331,7 +331,7 @@ def test_divergence_is_one_line_and_non_finite_checkpoints_are_refused(tmp_path)
 # ----- 6: resume applies this run's hyperparameters -----------------------------------------------------------
 def test_resume_applies_the_new_learning_rate(tmp_path):
     first = tmp_path / "first"
-    train(tiny("train.iterations=2"), first)
+    train(tiny("train.iterations=2", "algo.lr=1e-4"), first)
     last = first / "checkpoints" / "last.pt"
     ck = load_checkpoint(last)
     assert {g["lr"] for g in ck["optim"]["param_groups"]} == {1e-4}
