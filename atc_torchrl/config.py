@@ -79,7 +79,9 @@ class AlgoConfig:
     epochs: int = 4  # ours (docs/tuning.md); with critic_coef 1.0, 4 epochs had collapsed on case A
     minibatch_size: int = 4096  # ours: agent-steps per minibatch
     max_grad_norm: float = 1.0  # ours
-    bf16: bool = False  # bfloat16 autocast for the network in the update (ours)
+    # ours: bfloat16 autocast for the network in the update, the output layer in fp32; "auto" = where the CPU
+    # multiplies bf16 in hardware (AMX / AVX512-BF16), where it ran the update ~2x faster (README, Speed)
+    bf16: Any = "auto"
     max_bad_steps: int = 5  # non-finite losses or gradients in a row (each step skipped) before the run stops
 
     def __post_init__(self):
@@ -96,6 +98,8 @@ class AlgoConfig:
         _positive("algo", "minibatch_size", self.minibatch_size, integer=True)
         if self.minibatch_size < 2:
             raise ConfigError(f"algo.minibatch_size = {self.minibatch_size}: must be at least 2 agent-steps")
+        if self.bf16 not in (True, False, "auto"):
+            raise ConfigError(f"algo.bf16 = {self.bf16!r}: must be true, false or auto")
         if self.critic_loss not in ("l1", "l2", "smooth_l1"):
             raise ConfigError(f"algo.critic_loss = {self.critic_loss!r}: choose one of l1, l2, smooth_l1")
 
@@ -108,12 +112,20 @@ class CollectorConfig:
     parallel_episodes: int = 30  # the paper's 30 parallel workers: episodes collected side by side per update
     envs_per_worker: Optional[int] = None  # null = parallel_episodes / max(workers, 1)
     steps: int = 128  # decision steps per episode stream per update (ours)
+    # true: each update gets parallel_episodes whole episodes, started together and played to their end (the
+    # paper's collection; `steps` is then unused); false: fixed-length batches that cut episodes (ours)
+    whole_episodes: bool = False
 
     def __post_init__(self):
         _positive("collector", "workers", self.workers, integer=True, zero=True)
         _positive("collector", "parallel_episodes", self.parallel_episodes, integer=True)
         _positive("collector", "envs_per_worker", self.envs_per_worker, integer=True, allow_none=True)
         _positive("collector", "steps", self.steps, integer=True)
+        if self.whole_episodes and self.workers:
+            raise ConfigError(
+                f"collector.whole_episodes=true collects in this process, but collector.workers={self.workers}: "
+                "set collector.workers=0 (or collector.whole_episodes=false)"
+            )
 
     @property
     def envs_per_process(self) -> int:
@@ -146,7 +158,9 @@ class BudgetConfig:
     episodes: Optional[int] = 300
     iterations: Optional[int] = None
     minutes: Optional[float] = None
-    eval_episodes: int = 50  # greedy evaluation episodes at the end (a seed stream training never uses); 0 = none
+    # evaluation episodes at the end, played greedy and sampled (the seed stream "eval", which neither training
+    # nor the selection of best.pt uses); 0 = none
+    eval_episodes: int = 50
 
     def __post_init__(self):
         for name in ("episodes", "iterations"):
@@ -166,10 +180,24 @@ class ConvergenceConfig:
 
 @dataclass
 class CheckpointConfig:
+    """last.pt, and best.pt: the weights that scored best on fresh episodes of the selection seed stream
+    ("select": neither training nor the final evaluation plays it), ranked by the lower of their greedy and
+    sampled mean scores (a policy that only works thanks to sampling noise is not recommended)."""
+
     every: int = 10  # iterations between checkpoints/last.pt; 0 = only at the end (best.pt on every new best)
+    # training episodes between selections (the first once convergence.window episodes were played), plus one
+    # on the final weights. One selection (50 case-A episodes in each mode, one thread) took 12-15 s on a shared
+    # 2-core machine that trained 0.87 episodes/s there: ~12 training episodes, 2-3 % of the time at 500
+    select_every: int = 500
+    # fresh episodes per selection, in each mode (up to 50 side by side); 0 = no selection: best.pt = the weights
+    # that played the best convergence.window-episode training rolling score (the rule before selection). With
+    # env.simulator=bluesky they are flown one at a time in the learner's process: keep it small there
+    select_episodes: int = 50
 
     def __post_init__(self):
         _positive("checkpoint", "every", self.every, integer=True, zero=True)
+        _positive("checkpoint", "select_every", self.select_every, integer=True)
+        _positive("checkpoint", "select_episodes", self.select_episodes, integer=True, zero=True)
 
 
 @dataclass

@@ -7,8 +7,8 @@ defaults:
   - base_config
   - env: default
   - model: d2mav_a
-  - algo: ppo
   - collector: default
+  - algo: ppo            # after collector: algo=paper also sets how episodes are collected
   - logger: default
   - _self_
   - override hydra/job_logging: none   # the run's own log goes to <run dir>/train.log (atc_torchrl/utils/report.py)

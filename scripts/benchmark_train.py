@@ -1,6 +1,6 @@
 """Throughput of the full PPO loop (collection + GAE + update) on the default config, in this process.
 
-    python scripts/benchmark_train.py [--iterations 6] [--warmup 1] [--bf16] [--workers 0] [overrides ...]
+    python scripts/benchmark_train.py [--iterations 6] [--warmup 1] [--bf16 auto|true|false] [--workers 0] [overrides ...]
     python scripts/benchmark_train.py --iterations 3 model.enc_dim=16 model.hidden_dim=32 +case=B
 
 Runs train() (atc_torchrl/training/trainer.py) on the composed Hydra config (conf/, default case A) for a few
@@ -36,6 +36,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing too
 
+from atc_torchrl.utils.hardware import native_bf16, use_bf16  # noqa: E402
 from atc_torchrl.utils.report import emit_result, setup_logging  # noqa: E402
 
 
@@ -142,15 +143,6 @@ class Probe:
             self.work = self._fresh()
 
 
-def native_bf16() -> bool:
-    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16); elsewhere torch emulates it slowly."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
 def compose(overrides: list[str]) -> dict:
     from hydra import compose as hcompose
     from hydra import initialize_config_dir
@@ -165,7 +157,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--iterations", type=int, default=6, help="PPO iterations in all (default 6)")
     p.add_argument("--warmup", type=int, default=1, help="first iterations left out of the rates (default 1)")
-    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast in the update (algo.bf16=true)")
+    p.add_argument("--bf16", choices=("auto", "true", "false"), default="auto",
+                   help="bfloat16 autocast in the update (algo.bf16); auto: where the CPU has native bf16")
     p.add_argument("--workers", type=int, default=0, help="collector worker processes (0 = in-process)")
     p.add_argument("--threads", type=int, default=None, help="learner torch threads (default: the config's)")
     p.add_argument("--out", default="runs/benchmark_train")
@@ -181,8 +174,8 @@ def main():
 
     overrides = [
         f"train.iterations={a.iterations}", "train.episodes=null", "train.minutes=null",
-        f"collector.workers={a.workers}", f"algo.bf16={str(a.bf16).lower()}", "logger.wandb.enabled=false",
-        "checkpoint.every=0", "convergence.stop=false", "train.eval_episodes=0",
+        f"collector.workers={a.workers}", f"algo.bf16={a.bf16}", "logger.wandb.enabled=false",
+        "checkpoint.every=0", "convergence.stop=false", "train.eval_episodes=0", "checkpoint.select_episodes=0",
         *([f"threads={a.threads}"] if a.threads else []), *a.overrides,
     ]
     try:
@@ -198,7 +191,8 @@ def main():
     torch.set_num_threads(int(cfg["threads"]))
     log.info("matmul rate, %d threads (2048^3 torch.mm, best of 5) ...", torch.get_num_threads())
     peak = {"fp32": matmul_rate(torch.float32)}
-    if native_bf16() or a.bf16:
+    bf16 = use_bf16(a.bf16 if a.bf16 == "auto" else a.bf16 == "true")
+    if native_bf16() or bf16:
         peak["bf16"] = matmul_rate(torch.bfloat16)
         log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])
     else:  # emulated bf16 runs at ~2 GFLOP/s: timing it would take minutes and say nothing useful
@@ -206,7 +200,7 @@ def main():
                  peak["fp32"])
 
     log.info("training %d iterations (%d warm-up): case %s, model %s, %d workers, bf16 %s",
-             a.iterations, a.warmup, cfg["env"]["case"], cfg["model"]["name"], a.workers, a.bf16)
+             a.iterations, a.warmup, cfg["env"]["case"], cfg["model"]["name"], a.workers, bf16)
     t0 = time.perf_counter()
     try:
         with Probe(cfg["model"]) as probe:
@@ -230,7 +224,7 @@ def main():
         "case": cfg["env"]["case"], "model": model["name"], "enc_dim": model.get("enc_dim"),
         "hidden_dim": model.get("hidden_dim"), "aircraft": cfg["env"]["aircraft"], "workers": a.workers,
         "parallel_episodes": cfg["collector"]["parallel_episodes"], "steps": cfg["collector"]["steps"],
-        "epochs": cfg["algo"]["epochs"], "minibatch_size": cfg["algo"]["minibatch_size"], "bf16": a.bf16,
+        "epochs": cfg["algo"]["epochs"], "minibatch_size": cfg["algo"]["minibatch_size"], "bf16": bf16,
         "threads": int(cfg["threads"]), "iterations": len(probe.iters), "measured_iterations": len(its),
         "agent_steps_per_s": round(sums["agent_steps"] / wall),
         # episode-equivalents: env steps per second over the mean episode length (as the training loop logs)
@@ -264,7 +258,6 @@ def main():
                    "rows": sums["agent_steps"], "k_rows": 0}
         collect_f, gae_f, update_f = col["flops"], gae["flops"], upd["flops"]
         k_upd = upd["k_rows"] / upd["rows"] if upd["rows"] else 1.0
-        dtype = "bf16" if a.bf16 else "fp32"
         rate = lambda f, s: f / s / 1e9  # noqa: E731
         result.update({
             "flops_per_agent_step_forward": round(d2mav_a_flops(model, k_upd)),
@@ -282,7 +275,9 @@ def main():
                                 "update": round(rate(update_f, sums["update_s"]), 2)},
             "fraction_of_matmul": {"loop_vs_fp32": round(rate(collect_f + gae_f + update_f, wall) / peak["fp32"], 4),
                                    "collect_vs_fp32": round(rate(collect_f, sums["collect_s"]) / peak["fp32"], 4),
-                                   f"update_vs_{dtype}": round(rate(update_f, sums["update_s"]) / peak[dtype], 4)},
+                                   "update_vs_fp32": round(rate(update_f, sums["update_s"]) / peak["fp32"], 4),
+                                   **({"update_vs_bf16": round(rate(update_f, sums["update_s"]) / peak["bf16"], 4)}
+                                      if bf16 else {})},
         })
     else:
         log.info("FLOP count is implemented for d2mav_a only: skipped for %s", model["name"])

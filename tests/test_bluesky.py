@@ -317,7 +317,8 @@ def test_training_in_bluesky(tmp_path):
     conf = os.path.join(os.path.dirname(__file__), "..", "conf")
     base = ["env.simulator=bluesky", "env.case=B", "env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60",
             "model.enc_dim=16", "model.hidden_dim=32", "collector.steps=60", "train.iterations=3",
-            "train.episodes=null", "train.eval_episodes=1", "logger.wandb.enabled=false", "threads=1"]
+            "train.episodes=null", "train.eval_episodes=1", "checkpoint.select_episodes=0",
+            "logger.wandb.enabled=false", "threads=1"]
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
         bad = OmegaConf.to_container(compose("config", overrides=base + ["collector.parallel_episodes=4"]))
         good = OmegaConf.to_container(compose("config", overrides=base + ["collector.parallel_episodes=1"]))
@@ -325,5 +326,7 @@ def test_training_in_bluesky(tmp_path):
         train(bad, tmp_path / "bad")
     result = train(good, tmp_path / "run")
     assert result["iterations"] == 3 and result["episodes"] >= 1
-    assert result["eval"]["simulator"] == "bluesky" and "bluesky_cd_los_pairs_per_episode" in result["eval"]
+    for mode in ("greedy", "sampled"):
+        ev = result["eval"][mode]
+        assert ev["simulator"] == "bluesky" and "bluesky_cd_los_pairs_per_episode" in ev, mode
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()

@@ -1,6 +1,6 @@
-"""Evaluation entry point: scripted floors and a tiny trained checkpoint end to end, greedy determinism, the
-network rebuilt from the checkpoint equals the trained actor, and one clear error (exit code 2) for a bad
-checkpoint or argument."""
+"""Evaluation entry point: scripted floors and a tiny trained checkpoint end to end, both modes side by side on
+the same episodes (each as it plays alone, deterministic), the network rebuilt from the checkpoint equals the
+trained actor, and one clear error (exit code 2) for a bad checkpoint or argument."""
 
 import csv
 import json
@@ -18,12 +18,13 @@ from atc_torchrl import make_env
 from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
 from atc_torchrl.evaluation.cli import main
 from atc_torchrl.evaluation.rollout import LogitsPolicy
+from atc_torchrl.utils.seeding import derive_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["env.arrival_min_s=36", "env.arrival_max_s=60"]  # short episodes (~90 steps with 4 aircraft)
-FIELDS = {"policy", "case", "aircraft", "episodes", "greedy", "seed", "eval_seed", "score_mean", "score_std",
-          "score_median", "los_aircraft_per_episode", "los_pairs_per_episode", "action_fraction",
-          "action_counts", "speed_changes_per_aircraft", "agent_steps", "out"}
+FIELDS = {"policy", "case", "aircraft", "episodes", "modes", "seed", "eval_seed", "simulator", "out"}
+SUMMARY = {"episodes", "eval_seed", "score_mean", "score_std", "score_median", "los_aircraft_per_episode",
+           "los_pairs_per_episode", "action_fraction", "action_counts", "speed_changes_per_aircraft", "agent_steps"}
 
 
 def _run(argv, capsys) -> tuple[int, dict | None, str]:
@@ -40,7 +41,8 @@ def checkpoint(tmp_path_factory):
 
     overrides = ["model.enc_dim=16", "model.hidden_dim=32", "env.aircraft=4", "env.arrival_min_s=36",
                  "env.arrival_max_s=60", "env.compile=false", "collector.parallel_episodes=4", "collector.steps=16",
-                 "train.iterations=1", "train.episodes=null", "train.eval_episodes=0", "logger.wandb.enabled=false",
+                 "train.iterations=1", "train.episodes=null", "train.eval_episodes=0", "checkpoint.select_episodes=0",
+                 "logger.wandb.enabled=false",
                  "threads=1", "seed=3"]
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = OmegaConf.to_container(compose("config", overrides=overrides), resolve=True)
@@ -50,19 +52,25 @@ def checkpoint(tmp_path_factory):
     return Path(result["checkpoint"])
 
 
-def check_against_episodes_csv(r: dict, out: Path) -> list[int]:
-    """The summary's score statistics recomputed with numpy from the per-episode scores in episodes.csv;
-    the per-episode rates from its other columns."""
+def check_against_episodes_csv(r: dict, out: Path) -> dict[str, list[int]]:
+    """Each mode's summary score statistics recomputed with numpy from its per-episode scores in episodes.csv
+    (a row per mode and episode); the per-episode rates from its other columns. -> {mode: sorted scores}"""
     rows = list(csv.DictReader((out / "episodes.csv").open()))
-    assert len(rows) == r["episodes"] and [int(x["episode"]) for x in rows] == list(range(len(rows)))
-    score = np.array([int(x["score"]) for x in rows], dtype=np.float64)
-    assert r["score_mean"] == pytest.approx(np.mean(score), abs=5e-5)
-    assert r["score_std"] == pytest.approx(np.std(score, ddof=1), abs=5e-5)
-    assert r["score_median"] == pytest.approx(np.median(score), abs=1e-9)
-    for key in ("los_aircraft", "los_pairs"):
-        assert r[f"{key}_per_episode"] == pytest.approx(np.mean([int(x[key]) for x in rows]), abs=5e-5), key
-    assert all(int(x["aircraft"]) == r["aircraft"] for x in rows)
-    return sorted(score.astype(int).tolist())
+    assert [x["mode"] for x in rows] == [m for m in r["modes"] for _ in range(r["episodes"])]
+    scores = {}
+    for mode in r["modes"]:
+        s, mine = r[mode], [x for x in rows if x["mode"] == mode]
+        assert len(mine) == s["episodes"] == r["episodes"]
+        assert [int(x["episode"]) for x in mine] == list(range(len(mine)))
+        score = np.array([int(x["score"]) for x in mine], dtype=np.float64)
+        assert s["score_mean"] == pytest.approx(np.mean(score), abs=5e-5)
+        assert s["score_std"] == pytest.approx(np.std(score, ddof=1), abs=5e-5)
+        assert s["score_median"] == pytest.approx(np.median(score), abs=1e-9)
+        for key in ("los_aircraft", "los_pairs"):
+            assert s[f"{key}_per_episode"] == pytest.approx(np.mean([int(x[key]) for x in mine]), abs=5e-5), key
+        assert all(int(x["aircraft"]) == r["aircraft"] for x in mine)
+        scores[mode] = sorted(score.astype(int).tolist())
+    return scores
 
 
 def test_summary_statistics_match_numpy(tmp_path, capsys):
@@ -71,46 +79,74 @@ def test_summary_statistics_match_numpy(tmp_path, capsys):
     out = tmp_path / "random"
     rc, r, _ = _run(["policy=random", "aircraft=4", "episodes=6", "num_envs=2", "seed=3", *SHORT, f"out={out}",
                      "progress=false"], capsys)
-    assert rc == 0 and r["episodes"] == 6
-    scores = check_against_episodes_csv(r, out)
+    assert rc == 0 and r["episodes"] == 6 and r["modes"] == ["scripted"]  # a scripted policy has one mode
+    scores = check_against_episodes_csv(r, out)["scripted"]
     assert scores[2] != scores[3], scores  # the test needs a median between two different scores
-    assert len(set(scores)) > 1 and r["score_std"] > 0
+    assert len(set(scores)) > 1 and r["scripted"]["score_std"] > 0
 
 
 def test_hold_policy(tmp_path, capsys):
     out = tmp_path / "hold"
     rc, r, _ = _run(["policy=hold", "aircraft=4", "episodes=6", "num_envs=3", *SHORT, f"out={out}",
                      "progress=false"], capsys)
-    assert rc == 0 and FIELDS <= set(r)
-    assert r["policy"] == "hold" and r["episodes"] == 6 and r["aircraft"] == 4 and r["greedy"] is None
-    assert r["action_fraction"] == {"decelerate": 0.0, "hold": 1.0, "accelerate": 0.0}
-    assert r["speed_changes_per_aircraft"] == 0.0 and r["agent_steps"] == r["action_counts"]["hold"] > 0
-    assert 0 <= r["score_mean"] <= 4 and r["los_pairs_per_episode"] >= 0
+    assert rc == 0 and FIELDS <= set(r) and r["modes"] == ["scripted"] and SUMMARY <= set(r["scripted"])
+    assert "greedy" not in r and "sampled" not in r
+    assert r["policy"] == "hold" and r["episodes"] == 6 and r["aircraft"] == 4
+    s = r["scripted"]
+    assert s["action_fraction"] == {"decelerate": 0.0, "hold": 1.0, "accelerate": 0.0}
+    assert s["speed_changes_per_aircraft"] == 0.0 and s["agent_steps"] == s["action_counts"]["hold"] > 0
+    assert 0 <= s["score_mean"] <= 4 and s["los_pairs_per_episode"] >= 0
     assert json.loads((out / "result.json").read_text()) == r
     assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 6
     check_against_episodes_csv(r, out)
 
 
-def test_checkpoint_greedy_is_deterministic(checkpoint, tmp_path, capsys):
+def test_checkpoint_both_modes_side_by_side_on_the_same_episodes(checkpoint, tmp_path, capsys):
+    """The default plays greedy and sampled on the same fresh episodes (one eval seed): the table has a column
+    for each, result.json a summary for each, episodes.csv a row per mode and episode; each mode's numbers
+    are the ones it gives alone (mode=greedy / mode=sampled), and a second run gives the same numbers."""
     base = [f"checkpoint={checkpoint}", "episodes=4", "num_envs=4", "seed=11", "progress=false"]
-    rc, a, _ = _run([*base, f"out={tmp_path / 'a'}"], capsys)
-    assert rc == 0 and FIELDS <= set(a)
-    assert a["policy"] == "checkpoint" and a["model"] == "d2mav_a" and a["greedy"] is True
+    rc, a, err = _run([*base, f"out={tmp_path / 'a'}"], capsys)
+    assert rc == 0 and FIELDS <= set(a) and a["modes"] == ["greedy", "sampled"], err
+    assert a["policy"] == "checkpoint" and a["model"] == "d2mav_a"
     assert a["aircraft"] == 4 and a["case"] == "A" and a["trained_iterations"] == 1  # the checkpoint's env
-    assert abs(sum(a["action_fraction"].values()) - 1) < 1e-3
-    rc, b, _ = _run([*base, f"out={tmp_path / 'b'}"], capsys)
-    assert rc == 0
+    g, s = a["greedy"], a["sampled"]
+    assert SUMMARY <= set(g) and SUMMARY <= set(s)
+    assert g["eval_seed"] == s["eval_seed"] == a["eval_seed"] == derive_seed(11, "eval")  # the same episodes
+    for x in (g, s):
+        assert abs(sum(x["action_fraction"].values()) - 1) < 1e-3
+    assert g["action_counts"] != s["action_counts"]  # two policies did play
+    assert json.loads((tmp_path / "a" / "result.json").read_text()) == a
+    check_against_episodes_csv(a, tmp_path / "a")
+    # the table: a header with the two modes, then each row with the greedy value and the sampled value
+    lines = err.replace("\r", "\n").splitlines()
+    (header,) = [ln for ln in lines if ln.split() == ["greedy", "sampled"]]
+    (score,) = [ln for ln in lines if ln.lstrip().startswith("score ") and "+-" in ln]
+    cols = [header.index("greedy"), header.index("sampled")]
+    assert score[cols[0]:cols[1]].strip() == f"{g['score_mean']:.3f} +- {g['score_std']:.3f}", (header, score)
+    assert score[cols[1]:].strip() == f"{s['score_mean']:.3f} +- {s['score_std']:.3f}", (header, score)
+
+    # each mode alone, in another run: the numbers it has beside the other (so both are deterministic too)
     same = ("score_mean", "score_std", "los_aircraft_per_episode", "los_pairs_per_episode", "action_counts",
             "agent_steps", "eval_seed")
-    assert {k: a[k] for k in same} == {k: b[k] for k in same}
-    assert (tmp_path / "a" / "episodes.csv").read_text() == (tmp_path / "b" / "episodes.csv").read_text()
-    check_against_episodes_csv(a, tmp_path / "a")
-    # The default directory is <run dir>/eval/<case>_<aircraft>/; overrides apply on top of the checkpoint's env.
-    rc, c, _ = _run([f"checkpoint={checkpoint}", "episodes=2", "num_envs=2", "aircraft=3", "greedy=false",
-                     "progress=false"], capsys)
-    assert rc == 0 and c["aircraft"] == 3 and c["greedy"] is False
+    rows = (tmp_path / "a" / "episodes.csv").read_text().splitlines()
+    for mode in ("greedy", "sampled"):
+        rc, one, _ = _run([*base, f"mode={mode}", f"out={tmp_path / mode}"], capsys)
+        assert rc == 0 and one["modes"] == [mode] and sorted(set(one) & {"greedy", "sampled"}) == [mode]
+        assert {k: one[mode][k] for k in same} == {k: a[mode][k] for k in same}, mode
+        alone = (tmp_path / mode / "episodes.csv").read_text().splitlines()
+        assert alone == [rows[0], *(r for r in rows if r.startswith(mode + ","))], mode
+
+    # Default folders: <run dir>/eval/<case>_<aircraft>/ for both modes, _sampled for one (greedy=false, the old
+    # spelling, still works); overrides apply on top of the checkpoint's env.
+    short = [f"checkpoint={checkpoint}", "episodes=2", "num_envs=2", "aircraft=3", "progress=false"]
+    rc, c, err = _run([*short, "greedy=false"], capsys)
+    assert rc == 0 and c["aircraft"] == 3 and c["modes"] == ["sampled"] and "greedy" not in c
+    assert "greedy=false is deprecated: it means mode=sampled" in err
     assert Path(c["out"]) == checkpoint.parent.parent / "eval" / "A_3_sampled"
-    assert (Path(c["out"]) / "result.json").is_file()
+    rc, d, _ = _run(short, capsys)
+    assert rc == 0 and Path(d["out"]) == checkpoint.parent.parent / "eval" / "A_3"
+    assert (Path(c["out"]) / "result.json").is_file() and (Path(d["out"]) / "result.json").is_file()
 
 
 def test_rebuilt_network_matches_trained_actor(checkpoint):
@@ -148,6 +184,10 @@ def test_argument_errors(capsys, tmp_path):
         (["policy=greedy"], "policy"),
         ([], "give either checkpoint"),
         (["policy=hold", "greedy=maybe"], "greedy"),
+        (["policy=hold", "mode=fast"], "mode = 'fast': choose one of ['both', 'greedy', 'sampled']"),
+        (["policy=hold", "mode=sampled"], "mode=sampled: the scripted policy hold has one mode only"),
+        (["policy=random", "greedy=true"], "greedy=true: the scripted policy random has one mode only"),
+        ([f"checkpoint={tmp_path / 'a.pt'}", "greedy=true", "mode=sampled"], "greedy=true and mode=sampled disagree"),
         (["policy=hold", "env.aircraft_typo=3", "episodes=1", f"out={tmp_path}"], "aircraft_typo"),
         (["checkpoint"], "checkpoint"),
         ([f"checkpoint={tmp_path / 'nope.pt'}"], "no such file"),
@@ -174,9 +214,9 @@ def test_corrupt_checkpoint_exit_code(tmp_path, capsys, monkeypatch):
 
 def test_checkpoint_in_worker_processes(checkpoint, tmp_path, capsys):
     """workers=2: the episodes are shared by two spawned processes (the way BlueSky evaluations scale)."""
-    rc, r, _ = _run([f"checkpoint={checkpoint}", "episodes=5", "workers=2", "greedy=false", *SHORT,
+    rc, r, _ = _run([f"checkpoint={checkpoint}", "episodes=5", "workers=2", "mode=sampled", *SHORT,
                      f"out={tmp_path / 'w'}", "progress=false"], capsys)
-    assert rc == 0 and r["episodes"] == 5 and r["workers"] == 2
-    assert sum(r["action_counts"].values()) == r["agent_steps"] > 0
+    assert rc == 0 and r["episodes"] == 5 and r["modes"] == ["sampled"] and r["sampled"]["workers"] == 2
+    assert sum(r["sampled"]["action_counts"].values()) == r["sampled"]["agent_steps"] > 0
     assert len((tmp_path / "w" / "episodes.csv").read_text().splitlines()) == 1 + 5
     check_against_episodes_csv(r, tmp_path / "w")  # the two workers' episodes, gathered

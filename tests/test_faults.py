@@ -375,6 +375,8 @@ BAD = [
     ("algo.minibatch_size=1", "error: algo.minibatch_size = 1: must be at least 2 agent-steps"),
     ("collector.steps=0", "error: collector.steps = 0: must be a positive integer"),
     ("algo.epochs=0", "error: algo.epochs = 0: must be a positive integer"),
+    ("checkpoint.select_episodes=-1", "error: checkpoint.select_episodes = -1: must be a non-negative integer"),
+    ("checkpoint.select_every=0", "error: checkpoint.select_every = 0: must be a positive integer"),
     ("collector.parallel_episodes=0", "error: collector.parallel_episodes = 0: must be a positive integer"),
     ("env.aircraft=abc", "error: Error merging override env.aircraft=abc"),
     ("env.nope=1", "error: Could not override 'env.nope'"),
@@ -476,17 +478,27 @@ class BestWatch(Hook):
             self.scores.append(score)
 
 
-def test_resume_carries_the_best_score_and_best_pt_only_improves(tmp_path):
+# best.pt by selection on fresh episodes (the default; here 2 episodes per mode every 4 training episodes and
+# at the end, 12 + 12 iterations), and by the training rolling score (checkpoint.select_episodes=0, 30 + 30)
+RULES = {"selection": (["checkpoint.select_episodes=2", "checkpoint.select_every=4"], 12), "training_window": ([], 30)}
+
+
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_resume_carries_the_best_score_and_best_pt_only_improves(tmp_path, rule):
     run = tmp_path / "run"
     best, last = run / "checkpoints" / "best.pt", run / "checkpoints" / "last.pt"
     watch = BestWatch(best)
-    train(tiny("convergence.window=3", "train.iterations=30", "checkpoint.every=0"), run, hooks=[watch])
+    overrides, iterations = RULES[rule]
+    common = ["convergence.window=3", "checkpoint.every=0", *overrides]
+    train(tiny(*common, f"train.iterations={iterations}"), run, hooks=[watch])
     assert watch.scores, "no best.pt was written: the test needs finished episodes"
-    saved = float(load_checkpoint(best)["counters"]["best_score"])
+    ck = load_checkpoint(best)
+    saved = float(ck["counters"]["best_score"])
+    assert ck["counters"]["best_rule"] == rule and ("selection" in ck) == (rule == "selection")
     assert float(load_checkpoint(last)["counters"]["best_score"]) == saved == watch.scores[-1]
     first_run = len(watch.scores)
 
-    trainer = Trainer(tiny("convergence.window=3", "train.iterations=60", "checkpoint.every=0", f"resume={last}"),
+    trainer = Trainer(tiny(*common, f"train.iterations={2 * iterations}", f"resume={last}"),
                       run, hooks=[watch])  # the same run dir: the saved best.pt is the one to beat
     try:
         assert math.isfinite(trainer.counters["best_score"]) and trainer.counters["best_score"] == saved

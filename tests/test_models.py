@@ -243,3 +243,37 @@ def test_ppo_loss_with_every_slot_inactive_is_finite():
     assert torch.isfinite(total) and total == 0
     total.backward()
     assert all(torch.isfinite(p.grad).all() for p in actor.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("name", sorted(NETS))
+def test_rows_grouped_by_intruder_count_give_the_one_block_results_and_gradients(name):
+    """Large batches run in groups of similar intruder count (ActiveSlotsNet): same outputs, same gradients
+    as the network on one padded block, with less padding computed."""
+    from atc_torchrl.models.policy import GROUP_MIN_ROWS, intruder_groups
+
+    torch.manual_seed(0)
+    actor, _ = make_actor_critic(name, **SMALL)
+    body = actor.module[0].module
+    n, k = GROUP_MIN_ROWS + 500, 12
+    count = torch.poisson(torch.full((n,), 4.0)).clamp(max=k).long()
+    imask = torch.arange(k) < count.unsqueeze(-1)
+    obs, intr = torch.randn(n, 5), torch.randn(n, k, 7) * imask.unsqueeze(-1)
+    active = torch.rand(n) < 0.9
+    calls = []
+    body.net.register_forward_hook(lambda m, args, out: calls.append(args[1].shape))
+    logits, value = body(obs, intr, imask, active)
+    assert len(calls) > 3 and sum(s[0] * s[1] for s in calls) < 0.7 * int(active.sum()) * int(count[active].max())
+    (logits.sum() + (value ** 2).sum()).backward()
+    grouped = [p.grad.clone() for p in body.parameters()]
+    body.zero_grad()
+    ref_logits, ref_value = body.net(obs[active], intr[active], imask[active])
+    (ref_logits.sum() + (ref_value ** 2).sum()).backward()
+    torch.testing.assert_close(logits[active], ref_logits)
+    torch.testing.assert_close(value[active], ref_value)
+    assert not logits[~active].any() and not value[~active].any()
+    for a, b in zip(grouped, [p.grad for p in body.parameters()]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    order, groups = intruder_groups(count)
+    assert sorted(order.tolist()) == list(range(n))
+    for rows, (size, width) in zip(count[order].split([s for s, _ in groups]), groups):
+        assert rows.numel() == size and width == rows.max() and (width == 0 or width < 2 * rows.min())  # padding < 2x

@@ -1,17 +1,23 @@
 """Evaluate a trained checkpoint, or a scripted floor, on fresh episodes: a Hydra app (Hydra's override
 grammar; the schema is `EvalConfig` below, the environment is the training schema `EnvConfig`).
 
-    python -m atc_torchrl.evaluate checkpoint=runs/<date>/<run>/checkpoints/best.pt
-    python -m atc_torchrl.evaluate checkpoint=PATH case=C aircraft=50 episodes=200 greedy=false
+    python -m atc_torchrl.evaluate checkpoint=runs/<date>/<run>/checkpoints/best.pt   # greedy and sampled
+    python -m atc_torchrl.evaluate checkpoint=PATH case=C aircraft=50 episodes=200 mode=sampled
     python -m atc_torchrl.evaluate policy=hold case=B            # the scripted floors need no checkpoint
     python -m atc_torchrl.evaluate checkpoint=PATH env.los_mode=instant_relevant env.compile=false
     python -m atc_torchrl.evaluate checkpoint=PATH simulator=bluesky episodes=20 export_scn=episode.scn
-    python -m atc_torchrl.evaluate -m checkpoint=a.pt,b.pt greedy=true,false     # a Hydra sweep
+    python -m atc_torchrl.evaluate -m checkpoint=a.pt,b.pt case=A,B                  # a Hydra sweep
 
-The environment is the checkpoint's (the default EnvConfig for scripted policies), with `case`, `aircraft`,
-`simulator` and any `env.FIELD=value` given here on top. Prints a short table on stderr and the result JSON
-as the last stdout line (also <out>/result.json); the per-episode statistics go to <out>/episodes.csv. A bad
-argument or an unreadable checkpoint prints one `error: ...` line and exits with code 2.
+A checkpoint is evaluated in both modes by default (mode=both): greedy (argmax of the logits) and sampled
+(actions drawn from them), on the same fresh episodes (the same eval seed stream: the first num_envs episodes
+are the same traffic in both, later ones come from that stream in the order episodes end), a paired
+comparison; mode=greedy or mode=sampled plays one (greedy=true|false is the old spelling of those two). A
+scripted policy has one mode. The environment is the checkpoint's (the default EnvConfig for scripted
+policies), with `case`, `aircraft`, `simulator` and any `env.FIELD=value` given here on top. Prints a table
+on stderr (a column per mode) and the result JSON as the last stdout line (also <out>/result.json): the
+settings, `modes` (the modes played) and one summary per mode under its name ("greedy", "sampled", or
+"scripted"); the per-episode statistics go to <out>/episodes.csv (a row per mode and episode). A bad argument
+or an unreadable checkpoint prints one `error: ...` line and exits with code 2.
 """
 
 from __future__ import annotations
@@ -31,10 +37,12 @@ from omegaconf import DictConfig, OmegaConf
 from atc_torchrl.config import typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError, WriteError
+from atc_torchrl.evaluation.evaluate import MODES
 
 log = logging.getLogger("atc_torchrl")
 
 SCRIPTED = ("random", "hold")
+MODE_CHOICES = ("both", *MODES)
 
 
 @dataclass
@@ -44,13 +52,14 @@ class EvalConfig:
     case: Optional[str] = None  # A, B, C, D or a sector YAML path (default: the checkpoint's; A for scripted)
     aircraft: Optional[int] = None  # aircraft per episode (default: the checkpoint's)
     simulator: Optional[str] = None  # vector | bluesky (default: the checkpoint's); BlueSky's CD referees
-    episodes: int = 200  # finished episodes to evaluate
-    greedy: bool = True  # true: argmax of the logits; false: actions sampled from the policy
+    episodes: int = 200  # finished episodes to evaluate (in each mode)
+    mode: str = "both"  # both | greedy (argmax of the logits) | sampled (actions drawn from them); scripted: both
+    greedy: Optional[bool] = None  # deprecated: true = mode=greedy, false = mode=sampled
     num_envs: int = 50  # episodes side by side in one batched environment (at most `episodes`)
     workers: int = 1  # processes sharing the episodes (BlueSky: set it to your cores); worker w plays "eval/w"
-    export_scn: Optional[str] = None  # PATH: also play one more episode and write it as a BlueSky scenario
+    export_scn: Optional[str] = None  # PATH: also play one more episode (greedy when mode=both), as a BlueSky scenario
     seed: Optional[int] = None  # the run seed (default: the checkpoint's); episodes: derive_seed(seed, "eval")
-    out: Optional[str] = None  # result folder (default <run dir>/eval/<case>_<aircraft>[_sampled]/)
+    out: Optional[str] = None  # result folder (default <run dir>/eval/<case>_<aircraft>[_greedy|_sampled]/)
     threads: int = 1  # torch threads (evaluation batches are small; extra threads slow a loaded machine down)
     device: str = "cpu"
     progress: bool = True  # a progress bar on stderr
@@ -67,6 +76,24 @@ class EvalConfig:
             raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=random|hold (a scripted floor)")
         if self.policy is not None and self.policy not in SCRIPTED:
             raise ConfigError(f"policy = {self.policy!r}: choose one of {list(SCRIPTED)} (or give checkpoint=PATH)")
+        if self.mode not in MODE_CHOICES:
+            raise ConfigError(f"mode = {self.mode!r}: choose one of {list(MODE_CHOICES)}")
+        if self.greedy is not None:  # the old spelling
+            alias = "greedy" if self.greedy else "sampled"
+            if self.mode not in ("both", alias):
+                raise ConfigError(f"greedy={str(self.greedy).lower()} and mode={self.mode} disagree: greedy= is the "
+                                  "old spelling of mode=greedy|sampled; give mode= only")
+            self.mode = alias
+        if self.policy is not None and self.mode != "both":
+            given = f"greedy={str(self.greedy).lower()}" if self.greedy is not None else f"mode={self.mode}"
+            raise ConfigError(f"{given}: the scripted policy {self.policy} has one mode only; leave it out")
+
+    @property
+    def modes(self) -> list[str]:
+        """The modes to play, in the order of the table's columns."""
+        if self.policy is not None:
+            return ["scripted"]
+        return list(MODES) if self.mode == "both" else [self.mode]
 
 
 ConfigStore.instance().store(name="base_eval", node=EvalConfig)
@@ -93,20 +120,24 @@ def _set_path(d: dict, path: str, value):
 
 
 def run(cfg: DictConfig, overrides: list[str]) -> dict:
-    """Build the policy and environment, play, report. Returns the result dict (already emitted)."""
+    """Build the policy and environment, play each mode, report. Returns the result dict (already emitted)."""
     from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
-    from atc_torchrl.evaluation.evaluate import evaluate_policy
-    from atc_torchrl.evaluation.rollout import ConstantPolicy, LogitsPolicy
+    from atc_torchrl.evaluation.evaluate import evaluate_policy, mode_policy
+    from atc_torchrl.evaluation.rollout import ConstantPolicy
     from atc_torchrl.models import RandomPolicy
     from atc_torchrl.utils.report import emit_result
     from atc_torchrl.utils.seeding import derive_seed
 
     opts: EvalConfig = typed(EvalConfig, cfg)
+    if opts.greedy is not None:
+        log.warning("greedy=%s is deprecated: it means mode=%s (mode=both plays the two side by side)",
+                    str(opts.greedy).lower(), opts.mode)
     if opts.checkpoint is not None:
         payload = load_checkpoint(opts.checkpoint)
         net, train_cfg = network_from_checkpoint(payload, opts.checkpoint)
+        net = net.to(opts.device)
         seed = opts.seed if opts.seed is not None else train_cfg.seed
-        policy = LogitsPolicy(net.to(opts.device), greedy=opts.greedy, seed=derive_seed(seed, "eval/actions"))
+        policies = {m: mode_policy(net, m, seed) for m in opts.modes}  # sampled: the stream "eval/actions"
         env_cfg = asdict(train_cfg.env)
         counters = payload.get("counters", {}) or {}
         what = {"policy": "checkpoint", "checkpoint": str(opts.checkpoint), "model": train_cfg.model.name,
@@ -115,6 +146,7 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     else:
         seed = opts.seed if opts.seed is not None else 0
         policy = RandomPolicy(seed=derive_seed(seed, "eval/actions")) if opts.policy == "random" else ConstantPolicy(1)
+        policies = {"scripted": policy}
         env_cfg = asdict(EnvConfig())
         what = {"policy": opts.policy, "checkpoint": None, "model": None}
     torch.set_num_threads(opts.threads)
@@ -129,17 +161,22 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     if opts.export_scn:
         _make_dir(Path(opts.export_scn).parent)
 
-    greedy = opts.greedy if what["policy"] == "checkpoint" else None
+    modes = opts.modes
     log.info("evaluating %s on case %s, %d aircraft, %d episodes (%s), seed %d",
-             what["checkpoint"] or f"the {what['policy']} policy", env.case, env.aircraft,
-             opts.episodes, {True: "greedy", False: "sampled", None: "scripted"}[greedy], seed)
-    summary, raw = evaluate_policy(policy, env, opts.episodes, opts.num_envs, seed, device=opts.device,
-                                   progress=opts.progress, workers=opts.workers)
-    write_episodes(out / "episodes.csv", raw, summary["episodes"])
-    result = {**what, "case": env.case, "aircraft": env.aircraft, "greedy": greedy,
-              "seed": seed, **summary, "out": str(out)}
-    if opts.export_scn:
-        result["scenario"] = export_scenario(policy, env, opts, seed, what)
+             what["checkpoint"] or f"the {what['policy']} policy", env.case, env.aircraft, opts.episodes,
+             " and ".join(modes) + (", the same episodes" if len(modes) > 1 else ""), seed)
+    summaries, raws = {}, {}
+    for m in modes:
+        summaries[m], raws[m] = evaluate_policy(policies[m], env, opts.episodes, opts.num_envs, seed,
+                                                device=opts.device, progress=opts.progress, workers=opts.workers,
+                                                desc=f"eval {m}" if m != "scripted" else "eval")
+    first = summaries[modes[0]]
+    write_episodes(out / "episodes.csv", raws, first["episodes"])
+    result = {**what, "case": env.case, "aircraft": env.aircraft, "seed": seed, "modes": modes,
+              "episodes": first["episodes"], "eval_seed": first["eval_seed"], "simulator": first["simulator"],
+              **summaries, "out": str(out)}
+    if opts.export_scn:  # the first mode's policy: greedy when both are played
+        result["scenario"] = {"mode": modes[0], **export_scenario(policies[modes[0]], env, opts, seed, what)}
     print_table(result)
     return emit_result(result, out)
 
@@ -158,7 +195,7 @@ def default_out(opts: EvalConfig, case: str, aircraft: int) -> Path:
         return Path("runs") / "eval" / opts.policy / tag
     ck = Path(opts.checkpoint).resolve()
     run_dir = ck.parent.parent if ck.parent.name == "checkpoints" else ck.parent
-    return run_dir / "eval" / (tag if opts.greedy else tag + "_sampled")
+    return run_dir / "eval" / (tag if opts.mode == "both" else f"{tag}_{opts.mode}")
 
 
 def export_scenario(policy, env_cfg: EnvConfig, opts: EvalConfig, seed: int, what: dict) -> dict:
@@ -176,39 +213,57 @@ def export_scenario(policy, env_cfg: EnvConfig, opts: EvalConfig, seed: int, wha
     return {"path": path, "env_seed": env_seed, **stats}
 
 
-def write_episodes(path: Path, raw: dict, n: int):
-    keys = [k for k in raw if isinstance(raw[k], list) and len(raw[k]) == n and k != "actions"]
+def write_episodes(path: Path, raws: dict, n: int):
+    """One row per mode and episode: mode, episode (0..n-1 in each mode), the per-episode statistics."""
+    first = next(iter(raws.values()))
+    keys = [k for k in first if isinstance(first[k], list) and len(first[k]) == n and k != "actions"]
     try:
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["episode", *keys])
-            for i in range(n):
-                w.writerow([i, *(raw[k][i] for k in keys)])
+            w.writerow(["mode", "episode", *keys])
+            for mode, raw in raws.items():
+                for i in range(n):
+                    w.writerow([mode, i, *(raw[k][i] for k in keys)])
     except OSError as exc:
         raise WriteError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def print_table(r: dict):
-    af = r["action_fraction"]
+    """The settings, then a column per mode."""
+    modes = r["modes"]
+    s = [r[m] for m in modes]
+
+    def each(fmt):
+        return [fmt(x) for x in s]
+
+    same = ", the same episodes in each mode" if len(modes) > 1 else ""
     rows = [
-        ("policy", r["checkpoint"] or r["policy"]),
-        ("setting", f"case {r['case']}, {r['aircraft']} aircraft, {r['episodes']} episodes, "
-                    f"{ {True: 'greedy', False: 'sampled', None: 'scripted'}[r['greedy']] }, seed {r['seed']}, "
-                    f"{r['simulator']} simulator"),
-        ("score", f"mean {r['score_mean']:.3f}  std {r['score_std']:.3f}  median {r['score_median']:g}"
-                  f"  ({100 * r['score_fraction']:.1f}% of aircraft reach the goal without LOS)"),
-        ("LOS / episode", f"aircraft {r['los_aircraft_per_episode']:.3f}  pairs {r['los_pairs_per_episode']:.3f}"),
-        *([("BlueSky CD", f"LOS aircraft {r['bluesky_cd_los_aircraft_per_episode']:.3f}  pairs "
-                          f"{r['bluesky_cd_los_pairs_per_episode']:.3f} per episode (its own detection, "
-                          "1 s checks, 3 nm zone)")] if "bluesky_cd_los_pairs_per_episode" in r else []),
-        ("actions", f"decelerate {100 * af['decelerate']:.1f}%  hold {100 * af['hold']:.1f}%  "
-                    f"accelerate {100 * af['accelerate']:.1f}%"),
-        ("speed changes", f"{r['speed_changes_per_aircraft']:.3f} per aircraft, "
-                          f"{r['speed_changes_per_episode']:.2f} per episode"),
-        ("run", f"{r['agent_steps']} agent-steps in {r['wall_s']:.1f} s ({r['agent_steps_per_s']} /s) -> {r['out']}"),
+        ("policy", [r["checkpoint"] or r["policy"]]),
+        ("setting", [f"case {r['case']}, {r['aircraft']} aircraft, {r['episodes']} episodes{same}, seed {r['seed']}, "
+                     f"{r['simulator']} simulator"]),
+        *([("", modes)] if modes != ["scripted"] else []),
+        ("score", each(lambda x: f"{x['score_mean']:.3f} +- {x['score_std']:.3f}")),
+        ("score median", each(lambda x: f"{x['score_median']:g}")),
+        ("goal, no LOS", each(lambda x: f"{100 * x['score_fraction']:.1f}% of aircraft")),
+        ("LOS / episode", each(lambda x: f"{x['los_aircraft_per_episode']:.3f} aircraft, "
+                                         f"{x['los_pairs_per_episode']:.3f} pairs")),
+        *([("BlueSky CD", each(lambda x: f"{x['bluesky_cd_los_aircraft_per_episode']:.3f} aircraft, "
+                                         f"{x['bluesky_cd_los_pairs_per_episode']:.3f} pairs"))]
+          if "bluesky_cd_los_pairs_per_episode" in s[0] else []),
+        ("actions d/h/a", each(lambda x: "/".join(f"{100 * x['action_fraction'][a]:.1f}"
+                                                 for a in ("decelerate", "hold", "accelerate")) + " %")),
+        ("speed changes", each(lambda x: f"{x['speed_changes_per_aircraft']:.3f} per aircraft, "
+                                         f"{x['speed_changes_per_episode']:.2f} per episode")),
+        ("run", each(lambda x: f"{x['agent_steps']} agent-steps, {x['wall_s']:.1f} s")),
+        ("out", [r["out"]]),
     ]
+    if "bluesky_cd_los_pairs_per_episode" in s[0]:  # what the referee's numbers are
+        rows.append(("", ["BlueSky CD: its own detection, 1 s checks, 3 nm zone, per episode"]))
     width = max(len(k) for k, _ in rows)
-    sys.stderr.write("\r" + "\n".join(f"  {k:<{width}}  {v}" for k, v in rows) + "\n")  # \r: after tqdm
+    col = max(len(v) for _, vals in rows if len(vals) == len(modes) > 1 for v in vals) + 3 if len(modes) > 1 else 0
+    lines = [f"  {k:<{width}}  " + ("".join(f"{v:<{col}}" for v in vals).rstrip() if len(vals) > 1 else vals[0])
+             for k, vals in rows]
+    sys.stderr.write("\r" + "\n".join(line.rstrip() for line in lines) + "\n")  # \r: after tqdm
     sys.stderr.flush()
 
 

@@ -3,6 +3,10 @@ final evaluation. `python -m atc_torchrl.evaluate` (atc_torchrl/evaluation/cli.p
 
 Episodes come from the seed stream derive_seed(seed, "eval"), which training never uses; with workers > 1
 each worker process plays its own stream "eval/1", "eval/2", ... (BlueSky flies one episode per process).
+Training's selection of best.pt plays the stream "select" the same way (`stream=`), so that the final
+evaluation is not the episodes best.pt was chosen on. `evaluate_modes` plays a network greedily and sampled
+on the same episodes (the same env seed; the first `num_envs` episodes are the same traffic, later ones are
+drawn from the same stream in the order the episodes end).
 """
 
 from __future__ import annotations
@@ -15,9 +19,12 @@ import torch
 
 log = logging.getLogger("atc_torchrl")
 
+MODES = ("greedy", "sampled")  # how a trained network acts: argmax of its logits, or actions sampled from them
+
 
 # ----- the evaluation ----------------------------------------------------------------------------------------
-def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shard: int, device, progress):
+def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shard: int, device, progress,
+                stream: str = "eval", desc: str = "eval"):
     """One process's share of an evaluation: shard 0 is the single-process evaluation's episode stream."""
     from atc_torchrl import make_env
     from atc_torchrl.evaluation.rollout import play
@@ -27,14 +34,14 @@ def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shar
         torch.set_num_threads(1)
         for m in policy.modules():
             if isinstance(getattr(m, "generator", None), torch.Generator):
-                m.generator.manual_seed(derive_seed(seed, f"eval/actions/{shard}"))
-    env_seed = derive_seed(seed, "eval" if shard == 0 else f"eval/{shard}")
+                m.generator.manual_seed(derive_seed(seed, f"{stream}/actions/{shard}"))
+    env_seed = derive_seed(seed, stream if shard == 0 else f"{stream}/{shard}")
     env = make_env(num_envs=num_envs, seed=env_seed, device=device, **cfg)
-    desc, position = ("eval", None) if shard == 0 else (f"eval worker {shard}", shard - 1)  # a bar each
+    desc, position = (desc, None) if shard == 0 else (f"{desc} worker {shard}", shard - 1)  # a bar each
     return play(env, policy, episodes, progress=progress, desc=desc, position=position), env_seed
 
 
-def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress):
+def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress, stream, desc):
     """`workers` spawned processes (BlueSky is one simulator per process), the episodes split evenly."""
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -42,7 +49,7 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progre
     sizes = [episodes // workers + (w < episodes % workers) for w in range(workers)]
     t0 = time.perf_counter()
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, progress)
+        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, progress, stream, desc)
                    for w, n in enumerate(sizes) if n]
         parts = []
         for f in futures:
@@ -55,21 +62,25 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progre
     return raw
 
 
-def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int,
-                    device="cpu", progress: bool = True, workers: int = 1) -> tuple[dict, dict]:
-    """Play `episodes` fresh episodes (env seed derive_seed(seed, "eval")) -> (summary, raw play() result).
+def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int, device="cpu",
+                    progress: bool = True, workers: int = 1, stream: str = "eval",
+                    desc: str | None = None) -> tuple[dict, dict]:
+    """Play `episodes` fresh episodes (env seed derive_seed(seed, stream)) -> (summary, raw play() result).
 
     Usable from training code too: pass any torchrl policy and the env config (EnvConfig or dict). workers > 1
-    spreads the episodes over that many processes (their seed streams "eval/1", "eval/2", ...)."""
+    spreads the episodes over that many processes (their seed streams "<stream>/1", "<stream>/2", ...).
+    `desc` names the progress bar (default: the stream)."""
     from atc_torchrl.evaluation.rollout import summarize
 
     cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
     simulator = cfg.get("simulator", "vector")
     num_envs = 1 if simulator == "bluesky" else min(num_envs, episodes)  # BlueSky: one episode per process
+    desc = desc or stream
     if workers > 1:
-        raw, env_seed = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress), None
+        raw = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress, stream, desc)
+        env_seed = None
     else:
-        raw, env_seed = _play_shard(policy, cfg, episodes, num_envs, seed, 0, device, progress)
+        raw, env_seed = _play_shard(policy, cfg, episodes, num_envs, seed, 0, device, progress, stream, desc)
     summary = summarize(raw)
     n = max(len(raw["score"]), 1)
     aircraft = sum(raw["aircraft"]) or 1
@@ -97,3 +108,21 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     return summary, raw
 
 
+def mode_policy(net: torch.nn.Module, mode: str, seed: int, stream: str = "eval"):
+    """The network as the policy of one mode (MODES); sampling draws from the stream "<stream>/actions"."""
+    from atc_torchrl.evaluation.rollout import LogitsPolicy
+    from atc_torchrl.utils.seeding import derive_seed
+
+    if mode not in MODES:
+        raise ValueError(f"mode {mode!r}: one of {MODES}")
+    return LogitsPolicy(net, greedy=mode == "greedy", seed=derive_seed(seed, f"{stream}/actions"))
+
+
+def evaluate_modes(net: torch.nn.Module, env_cfg, episodes: int, num_envs: int, seed: int, modes=MODES,
+                   stream: str = "eval", device="cpu", progress: bool = True, workers: int = 1) -> dict:
+    """A network played in each of `modes` on the same fresh episodes (the env seed stream `stream`) ->
+    {mode: (summary, raw)}. Each mode gets its own environment and policy, so a mode's result is the same
+    whether it is played alone or beside the other (the comparison is paired)."""
+    return {mode: evaluate_policy(mode_policy(net, mode, seed, stream), env_cfg, episodes, num_envs, seed, device,
+                                  progress, workers, stream=stream, desc=f"{stream} {mode}")
+            for mode in modes}

@@ -81,6 +81,8 @@ class IntruderPolicyNet(nn.Module):
         # the outputs or, through 0 * nan, into the weight gradients.
         intr = intr.masked_fill(~mask.unsqueeze(-1), 0.0)
         s = self.own_encoder(own)
-        out = self.head(self.trunk(torch.cat([s, self.summarize(s, own, intr, mask)], dim=-1)))
+        hidden = self.trunk(torch.cat([s, self.summarize(s, own, intr, mask)], dim=-1))
+        with torch.autocast(hidden.device.type, enabled=False):  # under bf16 autocast: logits and value in fp32,
+            out = self.head(hidden.float())  # so PPO's probability ratio is not bf16 rounding (~1e-2)
         logits, value = out.split([self.n_actions, 1], dim=-1)
         return logits.reshape(*lead, self.n_actions), value.reshape(*lead, 1)

@@ -69,11 +69,31 @@ def trim_intruders(intruders, intruder_mask):
     return intruders[..., :k, :], intruder_mask[..., :k]
 
 
+# Rows at or above which the intruders are grouped by count (ActiveSlotsNet). The intruder encoder and the
+# attention are memory-bound ([rows, K, 128] tensors), so their cost follows the padded width K, not the
+# FLOPs; on a 4096-row minibatch (Poisson counts, mean 5.3) grouping by powers of two ran forward + backward
+# 1.6x faster in fp32 and 1.6x in bf16 (Xeon, 1 thread); on ~300 rows (one collection step) the extra calls
+# cost more than they save, so collection runs the rows as one block.
+GROUP_MIN_ROWS = 2048
+
+
+def intruder_groups(count: torch.Tensor):
+    """Rows grouped by intruder count rounded up to a power of two (0, 1, 2, 4, 8, ...): -> (row order,
+    [(rows in group, group width)]); each group's width is its largest real count, so padding stays < 2x."""
+    group = torch.where(count > 0, torch.ceil(torch.log2(count.clamp(min=1).float())).long() + 1, 0)
+    order = group.argsort(stable=True)
+    _, sizes = torch.unique_consecutive(group[order], return_counts=True)
+    widths = torch.segment_reduce(count[order].float(), "max", lengths=sizes).long()
+    return order, list(zip(sizes.tolist(), widths.tolist()))
+
+
 class ActiveSlotsNet(nn.Module):
-    """Runs the network only on active aircraft slots, with intruder padding trimmed to the batch.
+    """Runs the network only on active aircraft slots, with intruder padding trimmed.
 
     On case A about 2/3 of the slots are empty at any instant and most intruder columns are padding; the
-    outputs for empty slots are zeros (uniform logits, value 0), which nothing downstream uses.
+    outputs for empty slots are zeros (uniform logits, value 0), which nothing downstream uses. Large
+    batches (the update, GAE) are run in groups of similar intruder count, each trimmed to its own width:
+    every row's result is the same as in one block (padding is exact), only the work shrinks.
     """
 
     def __init__(self, net: nn.Module):
@@ -86,8 +106,18 @@ class ActiveSlotsNet(nn.Module):
         obs = observation.reshape(-1, observation.shape[-1])[idx]
         intr = intruders.reshape(-1, *intruders.shape[-2:])[idx]
         imask = intruder_mask.reshape(-1, intruder_mask.shape[-1])[idx]
-        intr, imask = trim_intruders(intr, imask)
-        logits, value = self.net(obs, intr, imask)
+        if idx.numel() >= GROUP_MIN_ROWS:
+            order, groups = intruder_groups(imask.sum(-1))
+            outs, start = [], 0
+            for size, width in groups:
+                rows = order[start:start + size]
+                start += size
+                outs.append(self.net(obs[rows], intr[rows, :width], imask[rows, :width]))
+            logits, value = torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
+            idx = idx[order]
+        else:
+            intr, imask = trim_intruders(intr, imask)
+            logits, value = self.net(obs, intr, imask)
         n = mask.numel()
         full_logits = logits.new_zeros(n, logits.shape[-1]).index_copy(0, idx, logits)
         full_value = value.new_zeros(n, value.shape[-1]).index_copy(0, idx, value)

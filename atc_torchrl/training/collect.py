@@ -1,5 +1,5 @@
 """Collection with TorchRL: in-process (workers = 0) or W synchronous worker processes, each running one
-batched environment of E episodes."""
+batched environment of E episodes; or, for the paper's protocol, batches of E whole episodes (WholeEpisodes)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from dataclasses import asdict
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from atc_torchrl.envs import make_env
 from atc_torchrl.errors import WorkerFailure
@@ -34,9 +35,13 @@ class EnvMaker:
         return make_env(num_envs=self.num_envs, seed=env_seed, device=self.device, **self.env_cfg)
 
 
-def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: int, seed: int):
-    """-> (collector, the in-process env or None). A batch comes back as [workers * envs, steps]."""
+def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: int, seed: int,
+                   whole_episodes: bool = False):
+    """-> (collector, the in-process env whose episodes a checkpoint can carry, or None). A batch comes back
+    as [workers * envs, steps], or [envs, longest episode] with whole_episodes."""
     env_cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
+    if whole_episodes:  # every batch starts fresh episodes: nothing in flight for a checkpoint to carry
+        return WholeEpisodes(EnvMaker(env_cfg, envs_per_worker, seed)(), policy), None
     if workers == 0:
         env = EnvMaker(env_cfg, envs_per_worker, seed)()
         return Collector(
@@ -55,6 +60,54 @@ def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: i
     )
     torch.set_num_threads(threads)  # MultiSyncCollector lowers the learner's thread count; set it back
     return collector, None
+
+
+class WholeEpisodes:
+    """The paper's collection: each batch holds E whole episodes, started together and played to their end.
+
+    TorchRL's collectors cut fixed-size batches and restart each episode as it ends; batches of whole
+    episodes have a length known only at their end, so this is the project's one collection loop of its own.
+    An episode that ends before the others waits: its later steps have no active aircraft (nothing is trained
+    on them) and its end is not repeated (their done flags are cleared), so it is recorded once.
+    """
+
+    procs: list = []  # no worker processes (dead_workers)
+
+    def __init__(self, env, policy):
+        self.env, self.policy = env, policy
+
+    def __iter__(self):
+        while True:
+            yield self.rollout()
+
+    @torch.no_grad()
+    def rollout(self):
+        env = self.env
+        td = env.reset()
+        ended = torch.zeros(env.num_envs, 1, dtype=torch.bool, device=env.device)
+        steps = []
+        with set_exploration_type(ExplorationType.RANDOM):  # sample actions, as torchrl's collectors do
+            for _ in range(env.max_steps):
+                td = env.step(self.policy(td))
+                nxt = td.get("next")
+                for key in ("done", "terminated", "truncated"):
+                    nxt.set(key, nxt.get(key) & ~ended)
+                ended = ended | nxt.get("done")
+                steps.append(td)
+                if bool(ended.all()):
+                    break
+                td = step_mdp(td, keep_other=False, reward_keys=env.reward_keys, done_keys=env.done_keys,
+                              action_keys=env.action_keys)
+        return torch.stack(steps, dim=1).contiguous()
+
+    def reset(self):
+        pass
+
+    def update_policy_weights_(self):  # the policy is the learner's own module
+        pass
+
+    def shutdown(self, raise_on_error: bool = True):
+        pass
 
 
 def batches(collector, failure_file):

@@ -13,6 +13,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from atc_torchrl.errors import TrainingDiverged
+from atc_torchrl.utils.hardware import use_bf16
 from atc_torchrl.models.policy import (
     ACTION_KEY, INTRUDER_MASK_KEY, INTRUDERS_KEY, LOG_PROB_KEY, MASK_KEY, OBS_KEY, VALUE_KEY,
 )
@@ -110,7 +111,7 @@ def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torc
     skipped_before = guard.skipped
     params = [p for g in optim.param_groups for p in g["params"]]
     lr = optim.param_groups[0]["lr"]
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=bool(algo.bf16))
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16(algo.bf16))
     for _ in range(algo.epochs):
         perm = torch.randperm(n, generator=generator)
         for idx in perm.split(algo.minibatch_size):

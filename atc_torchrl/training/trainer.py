@@ -1,4 +1,4 @@
-"""The training run as named phases: collect, advantages, update, log, checkpoint, then evaluate at the end.
+"""The training run as named phases: collect, advantages, update, log, select, checkpoint, then evaluate at the end.
 
     Trainer(cfg, run_dir, hooks=[...]).run() -> result dict        (train.py: `train(cfg, run_dir)`)
 
@@ -8,8 +8,15 @@ through them, and anything else that must watch the loop plugs in the same way, 
 What the loop guarantees (it never loses good work):
 - a non-finite loss, gradient or weight skips that optimiser step; `algo.max_bad_steps` in a row stop the
   run with one line (TrainingDiverged); non-finite weights are never saved;
-- best.pt holds the weights that played the newest of the episodes its score averages (saved before the
-  update that follows), ranked against the best score so far, which a resumed run carries on;
+- best.pt holds the weights that scored best on fresh episodes of the selection seed stream ("select", which
+  neither training nor the final evaluation plays): every checkpoint.select_every training episodes once
+  convergence.window were played, and once more on the final weights, the current weights play
+  checkpoint.select_episodes episodes greedy and sampled, ranked by the lower of the two mean scores against
+  the best so far (which a resumed run carries on); best.pt and its counters record both scores, the
+  episode and the iteration. With checkpoint.select_episodes=0, best.pt holds the weights that played the
+  newest of the episodes of the best training rolling score (saved before the update that follows);
+- the selection and the final evaluation draw nothing from the training's random streams (a run with them
+  trains the same weights as one without);
 - SIGINT / SIGTERM end the current phase, save checkpoints/last.pt and raise Interrupted (exit 130 / 143);
 - resume applies this run's hyperparameters to the restored optimiser, and continues the saved episodes
   only when the env config is unchanged (otherwise it starts fresh episodes, and says so);
@@ -45,12 +52,16 @@ from atc_torchrl.utils.seeding import derive_seed
 
 log = logging.getLogger("atc_torchrl")
 
-PHASES = ("collect", "advantages", "update", "log", "checkpoint", "evaluate")
+PHASES = ("collect", "advantages", "update", "log", "select", "checkpoint", "evaluate")
+SELECT, EVAL = "select", "eval"  # the seed streams of best.pt's selection and of the final evaluation
+NO_BEST = {"best_score": -math.inf, "best_greedy": -math.inf, "best_sampled": -math.inf, "best_episode": 0,
+           "best_iteration": 0, "best_rule": ""}  # the counters of best.pt before there is one (-inf: none)
 
 
 class Hook:
     """Override what you need. `value` is the phase's result: the batch [W*E, T] (collect), the flat valid
-    entries (advantages), the metrics dict (update, log), None (checkpoint), the summary (evaluate)."""
+    entries (advantages), the metrics dict (update, log), the selection's record (select: its scores, and
+    whether best.pt takes these weights), None (checkpoint), {mode: summary} (evaluate)."""
 
     def on_phase_start(self, trainer: "Trainer", phase: str):
         pass
@@ -116,17 +127,23 @@ class Trainer:
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=cfg.algo.lr)
         self.guard = FiniteGuard(cfg.algo.max_bad_steps)
         self.tracker = EpisodeTracker(cfg.env.aircraft, cfg.convergence.window)
-        self.counters = {"iteration": 0, "frames": 0, "agent_steps": 0, "wall_s": 0.0, "best_score": -math.inf}
+        self.counters = {"iteration": 0, "frames": 0, "agent_steps": 0, "wall_s": 0.0, **NO_BEST}
+        self.rule = "selection" if cfg.checkpoint.select_episodes else "training_window"  # how best.pt is chosen
         self.gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "minibatches"))
         self._best = None  # the weights to write as best.pt in the checkpoint phase
+        self._best_selection = None  # ... and the selection that chose them
+        self._selected_at = None  # the iteration of this run's last selection (the weights it scored)
         self._signals: StopSignals | None = None  # while run() runs
         self.saved: dict[str, int] = {}  # checkpoint name -> the iteration it was saved at, in this run
         self.resumed = self._load_start()
+        every = cfg.checkpoint.select_every  # the next selection: at the next multiple of select_every episodes
+        self._next_select = (self.tracker.episodes // every + 1) * every
         self.failure_file = self.run_dir / "worker_failure.txt"
         self.failure_file.unlink(missing_ok=True)
         os.environ[WorkerFailure.FILE_VAR] = str(self.failure_file)  # spawned workers inherit it
         c = cfg.collector
-        self.collector, self.env = make_collector(cfg.env, self.actor, c.workers, c.envs_per_process, c.steps, cfg.seed)
+        self.collector, self.env = make_collector(cfg.env, self.actor, c.workers, c.envs_per_process, c.steps, cfg.seed,
+                                                  whole_episodes=c.whole_episodes)
         self._restore_episodes()
         (self.run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
         self.loggers = make_loggers(cfg.logger, self.run_dir, self.run_dir.name)
@@ -157,8 +174,14 @@ class Trainer:
         self.tracker.load_state_dict(ck["tracker"])
         self.gen.set_state(ck["rng"]["minibatches"])
         torch.set_rng_state(ck["rng"]["torch"])
-        log.info("resumed from %s at iteration %d (%d episodes, best rolling score %.3f)", cfg.resume,
-                 self.counters["iteration"], self.tracker.episodes, self.counters["best_score"])
+        c = self.counters
+        rule = c["best_rule"] or ("training_window" if math.isfinite(c["best_score"]) else "")  # older checkpoints
+        if rule and rule != self.rule:  # the scores are not comparable: the first candidate of this run wins
+            log.info("the resumed run ranked best.pt by %s (score %.3f), this one by %s: its first candidate "
+                     "replaces best.pt", rule.replace("_", " "), c["best_score"], self.rule.replace("_", " "))
+            c.update(NO_BEST)
+        log.info("resumed from %s at iteration %d (%d episodes, best.pt score %.3f)", cfg.resume,
+                 c["iteration"], self.tracker.episodes, c["best_score"])
         ck["env_diff"] = sorted(k for k, v in vars(saved).items() if getattr(cfg.env, k) != v)
         return ck
 
@@ -190,16 +213,20 @@ class Trainer:
         return value
 
     def collect(self):
-        """The next batch [W*E, T]; finished episodes recorded; best.pt candidate (pre-update weights)."""
+        """The next batch [W*E, T]; finished episodes recorded; with checkpoint.select_episodes=0, the best.pt
+        candidate (the pre-update weights, which played the newest episodes of the rolling score)."""
         batch = next(self._batches, None)
         if batch is None:
             raise RuntimeError("the collector stopped yielding batches")
         batch = batch.reshape(-1, batch.shape[-1])
         self._new = self.tracker.add(batch)
-        rolling = self.tracker.rolling()
-        if self.tracker.episodes >= self.cfg.convergence.window and rolling > self.counters["best_score"]:
-            self.counters["best_score"] = rolling
+        rolling, c = self.tracker.rolling(), self.counters
+        if (self.rule == "training_window" and self.tracker.episodes >= self.cfg.convergence.window
+                and rolling > c["best_score"]):
+            c.update(best_score=rolling, best_episode=self.tracker.episodes, best_iteration=c["iteration"] + 1,
+                     best_rule=self.rule)
             self._best = {k: v.clone() for k, v in self.loss.state_dict().items()}  # these weights played them
+            self._best_selection = None
         return batch
 
     def advantages(self, batch):
@@ -232,12 +259,65 @@ class Trainer:
         self.loggers.log_scalars(metrics, step=c["iteration"])  # non-finite values too: divergence must show
         return metrics
 
+    def select_due(self) -> bool:
+        """Whether this iteration's weights are to be scored: select_every more episodes were played (the
+        first selection once convergence.window were)."""
+        ck, episodes = self.cfg.checkpoint, self.tracker.episodes
+        if not ck.select_episodes or episodes < self._next_select:
+            return False
+        self._next_select = (episodes // ck.select_every + 1) * ck.select_every
+        return episodes >= self.cfg.convergence.window
+
+    def select(self) -> dict:
+        """Score the current weights on fresh episodes of the selection stream, greedy and sampled; the lower of
+        the two mean scores ranks them against best.pt's, and a better one is the checkpoint phase's best.pt."""
+        c, n, t0 = self.counters, self.cfg.checkpoint.select_episodes, time.perf_counter()
+        summaries = self.fresh_episodes(SELECT, n)
+        g, s = summaries["greedy"]["score_mean"], summaries["sampled"]["score_mean"]
+        record = {"rule": "selection", "stream": SELECT, "env_seed": summaries["greedy"]["eval_seed"],
+                  "episodes": n, "at_episode": self.tracker.episodes, "iteration": c["iteration"],
+                  "score": min(g, s), "greedy": g, "sampled": s, "greedy_std": summaries["greedy"]["score_std"],
+                  "sampled_std": summaries["sampled"]["score_std"], "wall_s": round(time.perf_counter() - t0, 2)}
+        record["best"] = record["score"] > c["best_score"]
+        self._selected_at = c["iteration"]
+        self.loggers.log_scalars({"select_score_greedy": g, "select_score_sampled": s}, step=c["iteration"])
+        what = f"selection at episode {self.tracker.episodes}: greedy {g:.3f}, sampled {s:.3f}"
+        if record["best"]:
+            c.update(best_score=record["score"], best_greedy=g, best_sampled=s, best_episode=self.tracker.episodes,
+                     best_iteration=c["iteration"], best_rule="selection")
+            self._best = {k: v.clone() for k, v in self.loss.state_dict().items()}  # the weights just scored
+            self._best_selection = record
+            log.info("%s -> best.pt (%d episodes each, %.1f s)", what, n, record["wall_s"])
+        else:
+            log.info("%s; kept best.pt (%.3f, episode %d) (%d episodes each, %.1f s)", what, c["best_score"],
+                     c["best_episode"], n, record["wall_s"])
+        return record
+
+    def fresh_episodes(self, stream: str, n: int, progress: bool = False) -> dict:
+        """The current network on n fresh episodes of `stream`, greedy and sampled (the same episodes) ->
+        {mode: summary}. One torch thread (evaluation batches are small); the training's random streams are
+        left as they were."""
+        from atc_torchrl.evaluation.evaluate import evaluate_modes
+
+        threads = torch.get_num_threads()
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.set_num_threads(1)
+                played = evaluate_modes(self.body.module, self.cfg.env, n, num_envs=min(50, n), seed=self.cfg.seed,
+                                        stream=stream, progress=progress)
+        finally:
+            torch.set_num_threads(threads)
+        return {mode: summary for mode, (summary, _) in played.items()}
+
     def checkpoint(self, final: bool = False):
         every = self.cfg.checkpoint.every
         if self._best is not None:
-            save_checkpoint(self.ckpt_dir / "best.pt", self.payload(weights=self._best, env=False))
+            payload = self.payload(weights=self._best, env=False)
+            if self._best_selection is not None:
+                payload["selection"] = self._best_selection
+            save_checkpoint(self.ckpt_dir / "best.pt", payload)
             self.saved["best.pt"] = self.counters["iteration"]
-            self._best = None
+            self._best = self._best_selection = None
         if final or (every > 0 and self.counters["iteration"] % every == 0):
             save_checkpoint(self.ckpt_dir / "last.pt", self.payload())
             self.saved["last.pt"] = self.counters["iteration"]
@@ -248,18 +328,17 @@ class Trainer:
             return f"no checkpoint was written yet in {self.ckpt_dir}"
         return "kept: " + ", ".join(f"{self.ckpt_dir / k} (iteration {i})" for k, i in sorted(self.saved.items()))
 
-    def evaluate(self):
-        """Greedy, on the evaluation seed stream (never used in training)."""
-        from atc_torchrl.evaluation.evaluate import evaluate_policy
-        from atc_torchrl.evaluation.rollout import LogitsPolicy
-
+    def evaluate(self) -> dict:
+        """The final weights, greedy and sampled, on the same fresh episodes of the evaluation seed stream
+        (which neither training nor the selection plays) -> {"greedy": summary, "sampled": summary}."""
         n = self.cfg.train.eval_episodes
-        summary, _ = evaluate_policy(LogitsPolicy(self.body.module), self.cfg.env, n, num_envs=min(50, n),
-                                     seed=self.cfg.seed)
-        log.info("evaluation over %d fresh episodes (greedy): %.3f +- %.3f", n, summary["score_mean"],
-                 summary["score_std"])
-        self.loggers.log_scalars({"eval_score_mean": summary["score_mean"]}, step=self.counters["iteration"])
-        return summary
+        summaries = self.fresh_episodes(EVAL, n, progress=True)
+        g, s = summaries["greedy"], summaries["sampled"]
+        log.info("evaluation over %d fresh episodes: greedy %.3f +- %.3f, sampled %.3f +- %.3f", n,
+                 g["score_mean"], g["score_std"], s["score_mean"], s["score_std"])
+        self.loggers.log_scalars({"eval_score_mean_greedy": g["score_mean"],
+                                  "eval_score_mean_sampled": s["score_mean"]}, step=self.counters["iteration"])
+        return summaries
 
     # ----- the run -------------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -296,9 +375,13 @@ class Trainer:
                     self._phase("log", self.log_metrics, metrics, batch, now - t0)
                     bar.update(self._new)
                     bar.set_postfix(rolling=f"{self.tracker.rolling():.2f}", it=c["iteration"], refresh=False)
+                    if not signals.signum and self.select_due():
+                        self._phase("select", self.select)
                     self._phase("checkpoint", self.checkpoint)
                     if self._should_stop():
                         break
+                if not signals.signum and cfg.checkpoint.select_episodes and self._selected_at != c["iteration"]:
+                    self._phase("select", self.select)  # the final weights
                 c["wall_s"] = time.perf_counter() - t_start
                 self._phase("checkpoint", self.checkpoint, True)
                 if signals.signum:
@@ -359,16 +442,30 @@ class Trainer:
             p["env"] = state
         return p
 
+    def best(self) -> dict | None:
+        """What best.pt was chosen by: the rule, its score (the lower of greedy and sampled for a selection),
+        both modes' mean scores (selection), the episode count and iteration of its weights."""
+        c = self.counters
+        if not math.isfinite(c["best_score"]):
+            return None
+        finite = lambda v: v if math.isfinite(v) else None  # noqa: E731
+        path = self.ckpt_dir / "best.pt"  # a resumed run writes one when it beats the score it carried on
+        return {"rule": c["best_rule"], "score": c["best_score"], "greedy": finite(c["best_greedy"]),
+                "sampled": finite(c["best_sampled"]), "episode": c["best_episode"], "iteration": c["best_iteration"],
+                "path": str(path) if path.is_file() else None}
+
     def result(self, evaluation) -> dict:
         c, t = self.counters, self.tracker
         return {
-            "eval": evaluation,
+            "eval": evaluation,  # {"greedy": summary, "sampled": summary} on the stream "eval", or None
             "case": self.cfg.env.case,
             "model": self.cfg.model.name,
             "episodes": t.episodes,
             "iterations": c["iteration"],
             "score_rolling": round(t.rolling(), 4),
-            "best_score": c["best_score"] if math.isfinite(c["best_score"]) else None,
+            "best_score": c["best_score"] if math.isfinite(c["best_score"]) else None,  # best.pt's, as in "best"
+            "best_episode": c["best_episode"] if math.isfinite(c["best_score"]) else None,
+            "best": self.best(),
             "converged_at_episode": t.converged_at,
             "skipped_steps": self.guard.skipped,
             "wall_s": round(c["wall_s"], 1),

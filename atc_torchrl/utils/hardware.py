@@ -1,0 +1,22 @@
+"""What this CPU can do, for choices that depend on it (bf16 in the update)."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+
+@functools.cache
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16); elsewhere torch emulates it at a
+    few GFLOP/s, far slower than fp32."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def use_bf16(setting) -> bool:
+    """algo.bf16: true / false, or "auto" = where the CPU has native bf16."""
+    return native_bf16() if setting == "auto" else bool(setting)
