@@ -190,8 +190,10 @@ class Trainer:
         if ck is None:
             return
         if self.env is None or "env" not in ck:
-            log.info("resume starts fresh episodes (%s)", "the episodes ran in worker processes" if self.env is None
-                     else "the checkpoint holds no episodes in flight")
+            why = ("every update plays whole episodes" if self.cfg.collector.whole_episodes
+                   else "the episodes ran in worker processes" if self.env is None
+                   else "the checkpoint holds no episodes in flight")
+            log.info("resume starts fresh episodes (%s)", why)
         elif ck["env_diff"]:
             log.info("resume starts fresh episodes: the env config differs from the checkpoint's in %s",
                      ", ".join(f"env.{k}" for k in ck["env_diff"]))
