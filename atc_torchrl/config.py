@@ -79,9 +79,11 @@ class AlgoConfig:
     epochs: int = 4  # ours (docs/tuning.md); with critic_coef 1.0, 4 epochs had collapsed on case A
     minibatch_size: int = 4096  # ours: agent-steps per minibatch
     max_grad_norm: float = 1.0  # ours
-    # ours: bfloat16 autocast for the network in the update, the output layer in fp32; "auto" = where the CPU
-    # multiplies bf16 in hardware (AMX / AVX512-BF16), where it ran the update ~2x faster (README, Speed)
-    bf16: Any = "auto"
+    # ours: bfloat16 autocast for the network in the update (the output layer in fp32); "auto" = where the CPU
+    # multiplies bf16 in hardware (AMX / AVX512-BF16). Off by default: not shown to learn as fp32 does (a
+    # bf16 case-A run converged at episode 576, but its final policy scored 27.8 sampled on 200 fresh
+    # episodes, where fp32 runs scored >= 29.99; README, Results)
+    bf16: Any = False
     max_bad_steps: int = 5  # non-finite losses or gradients in a row (each step skipped) before the run stops
 
     def __post_init__(self):

@@ -157,8 +157,9 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--iterations", type=int, default=6, help="PPO iterations in all (default 6)")
     p.add_argument("--warmup", type=int, default=1, help="first iterations left out of the rates (default 1)")
-    p.add_argument("--bf16", choices=("auto", "true", "false"), default="auto",
-                   help="bfloat16 autocast in the update (algo.bf16); auto: where the CPU has native bf16")
+    p.add_argument("--bf16", choices=("auto", "true", "false"), default=None,
+                   help="bfloat16 autocast in the update (algo.bf16; default: the config's); auto: where the "
+                        "CPU has native bf16")
     p.add_argument("--workers", type=int, default=0, help="collector worker processes (0 = in-process)")
     p.add_argument("--threads", type=int, default=None, help="learner torch threads (default: the config's)")
     p.add_argument("--out", default="runs/benchmark_train")
@@ -174,9 +175,10 @@ def main():
 
     overrides = [
         f"train.iterations={a.iterations}", "train.episodes=null", "train.minutes=null",
-        f"collector.workers={a.workers}", f"algo.bf16={a.bf16}", "logger.wandb.enabled=false",
+        f"collector.workers={a.workers}", "logger.wandb.enabled=false",
         "checkpoint.every=0", "convergence.stop=false", "train.eval_episodes=0", "checkpoint.select_episodes=0",
-        *([f"threads={a.threads}"] if a.threads else []), *a.overrides,
+        *([f"threads={a.threads}"] if a.threads else []), *([f"algo.bf16={a.bf16}"] if a.bf16 else []),
+        *a.overrides,
     ]
     try:
         cfg = compose(overrides)
@@ -191,7 +193,7 @@ def main():
     torch.set_num_threads(int(cfg["threads"]))
     log.info("matmul rate, %d threads (2048^3 torch.mm, best of 5) ...", torch.get_num_threads())
     peak = {"fp32": matmul_rate(torch.float32)}
-    bf16 = use_bf16(a.bf16 if a.bf16 == "auto" else a.bf16 == "true")
+    bf16 = use_bf16(cfg["algo"]["bf16"])
     if native_bf16() or bf16:
         peak["bf16"] = matmul_rate(torch.bfloat16)
         log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])

@@ -277,3 +277,22 @@ def test_rows_grouped_by_intruder_count_give_the_one_block_results_and_gradients
     assert sorted(order.tolist()) == list(range(n))
     for rows, (size, width) in zip(count[order].split([s for s, _ in groups]), groups):
         assert rows.numel() == size and width == rows.max() and (width == 0 or width < 2 * rows.min())  # padding < 2x
+
+
+def test_bf16_autocast_runs_the_network_in_bf16_with_fp32_outputs():
+    """algo.bf16: the trunk in bfloat16, the output layer in fp32 (PPO's ratio is not bf16 rounding)."""
+    from atc_torchrl.utils.hardware import native_bf16, use_bf16
+
+    assert use_bf16("auto") == native_bf16() and use_bf16(True) and not use_bf16(False)
+    torch.manual_seed(0)
+    net = make_net("d2mav_a", **SMALL)
+    inputs = _inputs((64,), 6)
+    ref_logits, ref_value = net(*inputs)
+    dtypes = []
+    net.trunk[0].register_forward_hook(lambda m, args, out: dtypes.append(out.dtype))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits, value = net(*inputs)
+    assert dtypes == [torch.bfloat16] and logits.dtype == value.dtype == torch.float32
+    assert not torch.equal(logits, ref_logits)  # bf16 was used...
+    torch.testing.assert_close(logits, ref_logits, atol=0.05, rtol=0.05)  # ...and stays close
+    torch.testing.assert_close(value, ref_value, atol=0.05, rtol=0.05)
