@@ -9,6 +9,7 @@ chosen by env.simulator; everything else (scenario, observation, reward, LOS, st
 from __future__ import annotations
 
 import math
+import types
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -18,15 +19,20 @@ from torchrl.envs import EnvBase
 from atc_torchrl.airspace import SectorSet, resolve_case
 from atc_torchrl.envs import features as F
 from atc_torchrl.envs.config import EnvConfig
-from atc_torchrl.envs.observation import encode, qualify
-from atc_torchrl.envs.separation import FAR, closest_approach, separation_reward
+from atc_torchrl.envs.observation import encode, encode_compact, qualify
+from atc_torchrl.envs.separation import FAR, WIDTHS, active_width, closest_approach, separation_compact, separation_reward
 from atc_torchrl.envs.simulators import make_simulator
 from atc_torchrl.errors import ConfigError, SimulatorError, report_failure
 from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import make_dynamics
 from atc_torchrl.sim.scenario import arrival_gap_steps, draw_arrivals
+from atc_torchrl.utils.memory import retain_freed_memory
 
 STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps")
+STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entered", "left", "los", "success",
+              "los_pairs", "speed_changes", "intruder_overflow")
+OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
+_new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
 
 
 class ATCEnv(EnvBase):
@@ -49,13 +55,37 @@ class ATCEnv(EnvBase):
         self._make_specs()
         self.state = self._empty_state()
         self._obs = None  # the last observation, returned by resets that touch no episode
+        self._obs_of = None  # which state _obs observes (_fingerprint): partial resets re-observe only new episodes
+        self._obs_closest = False  # _obs was selected by distance (some ownship had more than K candidates)
+        self._over_env = None  # [E] episodes of _obs with an ownship over K candidates
+        self._selection = (False, None)  # (closest, over_env) of the last observation computed
         self._restored = False  # load_state_dict: the next full reset continues the restored episodes
-        # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode
+        self._bs1, self._bs2 = torch.Size([num_envs]), torch.Size([num_envs, cfg.aircraft])
+        self._all = torch.ones(num_envs, dtype=torch.bool, device=self.device)
+        self.widths = WIDTHS  # compacted widths for the pairwise work (separation.active_width)
+        # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode.
+        # One graph flies a step and observes it (motion, separation, reward, arrivals, intruder selection,
+        # features, statistics); resets observe the new episodes alone (any count of them: dynamic shapes).
         compile_ = self.sim.compilable and (cfg.compile is True or (cfg.compile == "auto" and num_envs >= 16))
-        wrap = (lambda f: torch.compile(f, dynamic=False)) if compile_ else (lambda f: f)
-        self._motion = wrap(self._motion_eager)
-        self._qualify = wrap(qualify)
-        self._encode = wrap(encode)
+        self.compiled = compile_
+        if compile_:  # batched steps allocate tens of MB each: reuse freed blocks, do not page-fault them in again
+            retain_freed_memory()
+
+        def wrap(method, dynamic=False):
+            if not compile_:
+                return method
+            # A private copy of the function's code per env and graph: torch.compile keeps its graphs (and
+            # their recompile limit) per code object, so envs of other shapes in this process share nothing.
+            f = method.__func__
+            own = types.FunctionType(f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__)
+            return torch.compile(types.MethodType(own, self), dynamic=dynamic)
+
+        # One graph per compacted width (separation.WIDTHS and M); resets of some episodes: any count of them
+        self._step_fn = wrap(self._step_tensors)
+        self._observe_fn = wrap(self._observe_tensors)
+        self._observe_some_fn = wrap(self._observe_tensors, dynamic=True)
+        self._closest_fn = wrap(self._closest_tensors)
+        self._closest_some_fn = wrap(self._closest_tensors, dynamic=True)
         self.set_seed(seed)
 
     # ----- specs -----------------------------------------------------------------------------------------
@@ -97,9 +127,9 @@ class ATCEnv(EnvBase):
         )
 
     # ----- state -----------------------------------------------------------------------------------------
-    def _empty_state(self) -> TensorDict:
-        """The whole simulator state as one TensorDict [E]: partial resets and checkpoints are one line each."""
-        e, m, dev = self.num_envs, self.m, self.device
+    def _empty_state(self, n: int | None = None) -> TensorDict:
+        """The whole simulator state as one TensorDict [E] (or [n]): partial resets and checkpoints are one line each."""
+        e, m, dev = self.num_envs if n is None else n, self.m, self.device
 
         def z(dtype, *shape):
             return torch.zeros(e, *shape, dtype=dtype, device=dev)
@@ -156,7 +186,7 @@ class ATCEnv(EnvBase):
             )
         self.state = state
         obs.batch_size = self.batch_size
-        self._obs = obs
+        self._obs, self._obs_of = obs, None
         self.rng.set_state(saved["rng"])
         self.episodes_started = int(saved.get("episodes_started", 0))
         self._restored = True  # a collector's reset() now picks these episodes up instead of new ones
@@ -173,7 +203,7 @@ class ATCEnv(EnvBase):
         return SimulatorError(msg)
 
     def _new_episodes(self, n: int) -> TensorDict:
-        st = self._empty_state()[:n].clone()
+        st = self._empty_state(n)
         ns = self.sectors.num_routes.shape[0]
         sector = torch.randint(0, ns, (n,), generator=self.rng, device=self.device)
         arrival, local = draw_arrivals(self.sectors.num_routes[sector], self.m, self.gap_min, self.gap_max, self.rng)
@@ -206,35 +236,102 @@ class ATCEnv(EnvBase):
         if reset is None and self._restored:
             self._restored = False
             return self._obs
+        e = self.num_envs
         if reset is None or self._obs is None:
-            self.state = self._new_episodes(self.num_envs)
-            self.episodes_started += self.num_envs
+            self.state = self._new_episodes(e)
+            self.episodes_started += e
             self.sim.start(self.state, None)
         else:
-            idx = reset.reshape(self.num_envs).nonzero().squeeze(-1)
+            idx = reset.reshape(e).nonzero().squeeze(-1)
             if idx.numel() == 0:  # torchrl asks after any per-agent done; no episode to restart
                 return self._obs
-            self.state[idx] = self._new_episodes(idx.numel())
+            # The other episodes' observation is the last one (_obs) when nothing else changed since: same
+            # state, not done, already counted (t > 0), and the same selection rule for the whole batch.
+            keep = torch.ones(e, dtype=torch.bool, device=self.device)
+            keep[idx] = False
+            reuse = (self._obs_of is not None and self._obs_of == self._fingerprint()
+                     and not bool((self._obs.get("done").squeeze(-1) & keep).any())
+                     and not bool(((self.state.get("t") == 0) & keep).any()))
+            fresh = self._new_episodes(idx.numel())
+            self.state[idx] = fresh
             self.episodes_started += idx.numel()
             self.sim.start(self.state, idx)
+            if reuse:
+                obs = self._observe_restarted(idx, keep, fresh)
+                if obs is not None:
+                    return obs
         # Restarted episodes have nothing left and are not done; the others keep their flags.
-        not_done = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
-        self._obs = self._observe(not_done, count_overflow=self.state["t"] == 0)
+        not_done = torch.zeros(e, 1, dtype=torch.bool, device=self.device)
+        self._obs = self._observe(not_done, count_overflow=self.state.get("t") == 0)
+        self._obs_of = self._fingerprint()
+        self._obs_closest, self._over_env = self._selection
         return self._obs
 
+    def _observe_restarted(self, idx, keep, fresh):
+        """The reset observation when only episodes `idx` (drawn as `fresh`) are new: theirs is computed, the
+        others' rows are the last observation's. None when the batch's selection rule changes (-> observe all)."""
+        n = idx.numel()
+        sub = {k: fresh.get(k) for k in STATE_KEYS}
+        none = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        o = self._observe_some_fn(sub, none, none, torch.ones(n, dtype=torch.bool, device=self.device),
+                                  active_width(sub["entered"] & ~sub["left"], self.widths))
+        closest = bool(o["any_over"]) or bool((self._over_env & keep).any())
+        if closest != self._obs_closest:
+            return None
+        if closest:
+            o["intruders"], o["intruder_maskf"] = self._closest_some_fn(sub)
+        sim_stats = {k: v.to(self.device)[idx] for k, v in self.sim.stats().items()}
+        new_obs = self._tds(o, sim_stats, n)[0]
+        overflow = self.state.get("intruder_overflow").clone()
+        overflow[idx] = o["overflow"]
+        self.state.set("intruder_overflow", overflow)
+        self._over_env = self._over_env.index_copy(0, idx, o["over_env"])
+        self._obs = self._obs.apply(lambda old, new: old.index_copy(0, idx, new), new_obs)
+        self._obs_of = self._fingerprint()
+        return self._obs
+
+    def _fingerprint(self):
+        """Identifies the state tensors and their in-place versions: whether _obs still observes the state."""
+        st = self.state
+        return (id(st),) + tuple((id(t), t._version) for t in (st.get(k) for k in STATE_KEYS))
+
     def _step_episodes(self, tensordict):
-        cfg, st = self.cfg, self.state
+        st = self.state
         action = tensordict.get(("agents", "action"))
-        active = self.active
+        tensors = {k: st.get(k) for k in STATE_KEYS}
+        step = self._step_tensors if self.sim.recording else self._step_fn  # recording: Python side effects
+        new, reward, left_now, entering, done, truncated = step(tensors, action, active_width(self.active, self.widths))
+        for k, v in new.items():
+            st.set(k, v)
+        self.sim.update(st, left_now, entering)
+        # A second graph: inside one, the compiler recomputes the per-aircraft motion inside the pairwise loops.
+        o = self._observe_fn({**tensors, **new}, done, truncated, self._all, active_width(new["entered"] & ~new["left"], self.widths))
+        st.set("intruder_overflow", o["overflow"])
+        obs, out = self._finish(o, reward)
+        self._obs, self._obs_of = obs, self._fingerprint()
+        self._obs_closest, self._over_env = self._selection
+        return out
+
+    def _step_tensors(self, st: dict, action: torch.Tensor, w: int):
+        """One decision step of every episode, tensors in and out (a graph the env compiles): the simulator
+        flies, then separation (over the active aircraft, compacted to width w), reward, LOS, departures and
+        arrivals."""
+        cfg = self.cfg
+        active = st["entered"] & ~st["left"]
         activef = active.to(torch.float32)
-        s1, v1, acc1, p1, d_close, los_pairs = self._motion(st, action, activef)
-        if cfg.los_mode == "instant_relevant":  # authors: the selected intruders at the decision instant only
-            q, dist, _, _, _ = self._qualify(self.sectors, st["route"], s1, p1, activef, cfg.selection)
+        s1, v1, acc1, p1 = self.sim.advance(st, action, active)
+        if cfg.los_mode == "continuous" and w < self.m:  # few aircraft active: pairs of the active ones only
+            d_close, los_pairs = separation_compact(st["pos"], p1, active, st["los_pairs"], cfg.los_nm, w)
+        elif cfg.los_mode == "continuous":
+            dpair = closest_approach(st["pos"], p1, activef)
+            under = (dpair < cfg.los_nm).to(dpair.dtype).triu(1)
+            d_close, los_pairs = dpair.amin(-1), torch.maximum(st["los_pairs"], under)
+        else:  # authors: the selected intruders at the decision instant only
+            q, dist, _, _, _ = qualify(self.sectors, st["route"], s1, p1, activef, cfg.selection)
             d_sel = torch.where(q > 0, dist, FAR)
             under = (d_sel < cfg.los_nm).float()
             los_pairs = torch.maximum(st["los_pairs"], torch.maximum(under, under.transpose(-1, -2)).triu(1))
             d_close = d_sel.amin(-1)
-        st["los_pairs"] = los_pairs
 
         # The reward for the step (active aircraft only), then LOS, removals, goals and the next arrivals.
         r = cfg.reward
@@ -242,94 +339,121 @@ class ATCEnv(EnvBase):
         changed = active & (action != HOLD)
         reward = separation_reward(d_close, cfg.los_nm, r.alpha, r.delta, r.radius_nm) - r.psi * changed
         reward = torch.where(active, reward, 0.0)
-        st["s"], st["v"], st["acc"], st["pos"] = s1, v1, acc1, p1
-        st["los"] |= los_now
-        st["speed_changes"] += changed.sum(-1)
+        los = st["los"] | los_now
         reached = active & (s1 >= self.sectors.length[st["route"]] - cfg.goal_radius_nm)
         left_now = reached | (los_now if cfg.on_los == "remove" else torch.zeros_like(reached))
-        st["success"] |= reached & ~st["los"]
-        st["left"] |= left_now
-        st["t"] += 1
-        entering = ~st["entered"] & (st["arrival"] == st["t"].unsqueeze(-1))
-        st["entered"] |= entering
+        t = st["t"] + 1
+        entering = ~st["entered"] & (st["arrival"] == t.unsqueeze(-1))
+        entered = st["entered"] | entering
         start = self.sectors.locate(st["route"], torch.zeros_like(s1))
-        st["pos"] = torch.where(entering.unsqueeze(-1), start, st["pos"])
-        self.sim.update(st, left_now, entering)
-        episode_done = (st["entered"] & st["left"]).all(-1, keepdim=True)
-        truncated = (st["t"] >= self.max_steps).unsqueeze(-1) & ~episode_done  # a safety net; never reached
-        out = self._observe(episode_done | truncated, truncated)
-        out.set(("agents", "reward"), reward.unsqueeze(-1))
-        self._obs = out.exclude(("agents", "reward"))
-        return out
-
-    def _motion_eager(self, st, action, activef):
-        """The simulator flies one step; every pair's closest approach during it, the distinct LOS pairs."""
-        s1, v1, acc1, p1 = self.sim.advance(st, action, activef > 0)
-        return (s1, v1, acc1, p1) + self._separation(st["pos"], p1, activef, st["los_pairs"])
-
-    def _separation(self, p0, p1, activef, los_pairs):
-        """Each aircraft's closest distance to any other over the step, and the distinct LOS pairs so far."""
-        dpair = closest_approach(p0, p1, activef)
-        under = (dpair < self.cfg.los_nm).to(dpair.dtype).triu(1)
-        return dpair.amin(-1), torch.maximum(los_pairs, under)
+        left = st["left"] | left_now
+        new = dict(
+            t=t, s=s1, v=v1, acc=acc1, pos=torch.where(entering.unsqueeze(-1), start, p1), entered=entered,
+            left=left, los=los, success=st["success"] | (reached & ~los), los_pairs=los_pairs,
+            speed_changes=st["speed_changes"] + changed.sum(-1),
+        )
+        episode_done = (entered & left).all(-1, keepdim=True)
+        truncated = (t >= self.max_steps).unsqueeze(-1) & ~episode_done  # a safety net; never reached
+        return new, reward.unsqueeze(-1), left_now, entering, episode_done | truncated, truncated
 
     def observe(self) -> TensorDict:
         """The observation of the traffic as it is now, with no side effect: what a policy needs to advise a
         live sector (intruder selection, features, masks), e.g. between steps or for a latency benchmark."""
         none = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
-        return self._observe(none, count_overflow=False)
+        return self._observe(none, count_overflow=False, update=False)
 
-    def _observe(self, episode_done, truncated=None, count_overflow=True) -> TensorDict:
-        """The observation, done flags and statistics of the current state (fresh tensors, never views)."""
-        cfg, st = self.cfg, self.state
-        active = self.active
+    def _observe(self, episode_done, truncated=None, count_overflow=True, update=True) -> TensorDict:
+        """The observation, done flags and statistics of the current state (fresh tensors, never views).
+        count_overflow: True / False, or a [E] mask of the episodes whose observation is new."""
+        st = self.state
+        if truncated is None:
+            truncated = torch.zeros_like(episode_done)
+        if not isinstance(count_overflow, torch.Tensor):  # one graph for every case: always a mask
+            count_overflow = self._all if count_overflow else ~self._all
+        o = self._observe_fn({k: st.get(k) for k in STATE_KEYS}, episode_done, truncated, count_overflow,
+                             active_width(self.active, self.widths))
+        if update:
+            st.set("intruder_overflow", o["overflow"])
+        return self._finish(o)[0]
+
+    def _observe_tensors(self, st: dict, episode_done, truncated, count_overflow, w: int):
+        """Intruder selection (in slot order; over the active aircraft compacted to width w), features, done
+        flags and statistics of the state `st` [n]; "any_over": some ownship has more than K candidates (then
+        the caller selects by distance)."""
+        cfg, k = self.cfg, self.k
+        active = st["entered"] & ~st["left"]
         activef = active.to(torch.float32)
         pos = st["pos"] * activef.unsqueeze(-1)
         route, s = st["route"], st["s"]
-        q, dist, own_dx, int_dx, count = self._qualify(self.sectors, route, s, pos, activef, cfg.selection)
-        closest = bool((count > self.k).any())  # rare: only then sort by distance
-        own, intruders, maskf, _ = self._encode(
-            self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx, int_dx, self.k, closest, cfg.los_nm
-        )
-        # count_overflow: True, or a [E] mask of the episodes whose observation is new (the restarted ones)
-        st["intruder_overflow"] += (count - self.k).clamp(min=0).sum(-1).long() * count_overflow
-        e, m = self.num_envs, self.m
-        stats = TensorDict(
-            **{k: v.to(self.device) for k, v in self.sim.stats().items()},
-            score=st["success"].sum(-1),
-            los_aircraft=st["los"].sum(-1),
-            los_pairs=st["los_pairs"].sum((-1, -2)).long(),
-            speed_changes=st["speed_changes"].clone(),
-            aircraft=torch.full((e,), m, dtype=torch.long, device=self.device),
-            intruder_overflow=st["intruder_overflow"].clone(),
-            steps=st["t"].clone(),
-            batch_size=[e],
-        )
+        if cfg.selection.same_route_max is None and w < self.m:  # few aircraft active: pairs of those only
+            own, intruders, maskf, count = encode_compact(self.sectors, route, s, st["v"], st["acc"], pos, activef,
+                                                          cfg.selection, k, cfg.los_nm, w)
+        else:  # all slots (the authors' same-route cap ranks by distance: on all slots, as it always did, for ties)
+            q, dist, own_dx, int_dx, count = qualify(self.sectors, route, s, pos, activef, cfg.selection)
+            own, intruders, maskf, _ = encode(self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx,
+                                              int_dx, k, False, cfg.los_nm)
+        over = count > k
+        # count_overflow: a [n] mask of the episodes whose observation is new (all of them after a step)
+        overflow = st["intruder_overflow"] + (count - k).clamp(min=0).sum(-1).long() * count_overflow
+        n, m = active.shape
         if truncated is None:
             truncated = torch.zeros_like(episode_done)
         # An aircraft is done from the step it leaves; a truncated episode ends every slot (no bootstrapping
         # into the next episode), but only a departure is terminal.
         agent_term = st["left"].unsqueeze(-1).clone()
-        agent_done = agent_term | truncated.unsqueeze(-1)
-        agents = TensorDict(
-            observation=own,
-            intruders=intruders,
-            intruder_mask=maskf > 0,
-            mask=active,
-            position=pos,
-            done=agent_done,
-            terminated=agent_term,
-            batch_size=[e, m],
+        return dict(
+            observation=own, intruders=intruders, intruder_maskf=maskf, mask=active, position=pos,
+            agent_done=agent_term | truncated.unsqueeze(-1), agent_term=agent_term,
+            done=episode_done.clone(), terminated=episode_done & ~truncated, truncated=truncated.clone(),
+            score=st["success"].sum(-1), los_aircraft=st["los"].sum(-1), los_pairs=st["los_pairs"].sum((-1, -2)).long(),
+            speed_changes=st["speed_changes"].clone(), aircraft=torch.full((n,), m, dtype=torch.long, device=s.device),
+            intruder_overflow=overflow.clone(), steps=st["t"].clone(),
+            overflow=overflow, over_env=over.any(-1), any_over=over.any(),
         )
-        return TensorDict(
-            agents=agents,
-            stats=stats,
-            done=episode_done,
-            terminated=episode_done & ~truncated,
-            truncated=truncated,
-            batch_size=[e],
-            device=self.device,
-        )
+
+    def _closest_tensors(self, st: dict):
+        """The closest-K selection (the rare steps where some ownship of the batch has more than K candidates):
+        intruders [n, M, K, 7] and their mask."""
+        cfg = self.cfg
+        active = st["entered"] & ~st["left"]
+        activef = active.to(torch.float32)
+        pos = st["pos"] * activef.unsqueeze(-1)
+        route, s = st["route"], st["s"]
+        q, dist, own_dx, int_dx, _ = qualify(self.sectors, route, s, pos, activef, cfg.selection)
+        _, intruders, maskf, _ = encode(self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx, int_dx,
+                                        self.k, True, cfg.los_nm)
+        return intruders, maskf
+
+    def _finish(self, o: dict, reward=None):
+        """-> (observation TensorDict, step output with the reward or None), after the rare closest-K case."""
+        closest = bool(o["any_over"])
+        if closest:
+            o["intruders"], o["intruder_maskf"] = self._closest_fn({k: self.state.get(k) for k in STATE_KEYS})
+        self._selection = closest, o["over_env"]  # how this observation selected its intruders
+        sim_stats = {k: v.to(self.device) for k, v in self.sim.stats().items()}
+        return self._tds(o, sim_stats, self.num_envs, reward)
+
+    def _tds(self, o: dict, sim_stats: dict, n: int, reward=None):
+        """The observation [n] (and the step output, with the reward) as TensorDicts of the spec's structure."""
+        dev = self.device
+        bs1 = self._bs1 if n == self.num_envs else torch.Size([n])
+        bs2 = self._bs2 if n == self.num_envs else torch.Size([n, self.m])
+
+        o["intruder_mask"] = o["intruder_maskf"] > 0  # here: a bool output of a compiled kernel is ~30x slower
+
+        def build(with_reward):
+            agents = {k: o[k] for k in OBS_KEYS}
+            agents["done"], agents["terminated"] = o["agent_done"], o["agent_term"]
+            if with_reward:
+                agents["reward"] = reward
+            stats = {**sim_stats, **{k: o[k] for k in STAT_KEYS}}
+            return _new_td(
+                {"agents": _new_td(agents, batch_size=bs2, device=dev), "stats": _new_td(stats, batch_size=bs1, device=dev),
+                 "done": o["done"], "terminated": o["terminated"], "truncated": o["truncated"]},
+                batch_size=bs1, device=dev,
+            )
+
+        return build(False), (build(True) if reward is not None else None)
 
 
 def make_env(

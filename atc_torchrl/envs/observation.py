@@ -8,24 +8,29 @@ from __future__ import annotations
 import torch
 
 from atc_torchrl.envs import features as F
-from atc_torchrl.envs.separation import FAR, pair_valid
+from atc_torchrl.envs.separation import FAR, compact, expand_rows, pair_valid
 
 
-def pair_geometry(sectors, route, s, pos, active):
-    """Pairwise distance and intersection distances; [E, M, M] each (o = row = ownship, i = column)."""
+def pair_terms(sectors, route_o, s_o, pos_o, route_i, s_i, pos_i):
+    """Distance and intersection distances of ownships o and intruders i (any broadcastable shapes [..., N];
+    positions [..., N, 2]): (dist, own_dx, int_dx, same route, crossing ahead of both).
+
+    One formula for the pairwise [E, M, M] tensors (o = row, i = column) and for the [E, M, K] entries of the
+    selected intruders, so the features of an intruder are exactly its entry of the pairwise tensors.
+    """
     g, c = sectors.cross_s_self.shape[1], sectors.cross_s_self.shape[2]
-    dist = (pos.unsqueeze(-2) - pos.unsqueeze(-3)).norm(dim=-1)
-    pair = route.unsqueeze(-1) * g + route.unsqueeze(-2)
-    s_own = sectors.cross_s_self.view(g * g, c)[pair]  # [E, M, M, C] crossing distance along ownship route
+    dist = (pos_o - pos_i).norm(dim=-1)
+    pair = route_o * g + route_i
+    s_own = sectors.cross_s_self.view(g * g, c)[pair]  # [..., N, C] crossing distance along ownship route
     s_int = sectors.cross_s_other.view(g * g, c)[pair]
-    so, si = s.unsqueeze(-1).unsqueeze(-1), s.unsqueeze(-2).unsqueeze(-1)
     if c == 1:  # straight routes cross at most once: no choice to make (the common, fast case)
         s_own, s_int = s_own.squeeze(-1), s_int.squeeze(-1)
         real = s_own >= 0
-        has_ahead = real & (s_own > so.squeeze(-1)) & (s_int > si.squeeze(-1))
-        own_dx, int_dx = s_own - s.unsqueeze(-1), s_int - s.unsqueeze(-2)
+        has_ahead = real & (s_own > s_o) & (s_int > s_i)
+        own_dx, int_dx = s_own - s_o, s_int - s_i
         crosses = real
     else:
+        so, si = s_o.unsqueeze(-1), s_i.unsqueeze(-1)
         real = s_own >= 0
         ahead = real & (s_own > so) & (s_int > si)
         has_ahead = ahead.any(-1)
@@ -33,14 +38,20 @@ def pair_geometry(sectors, route, s, pos, active):
         # route); with none ahead (a passed crossing, seen by proximity), the one nearest the ownship.
         nearest = torch.where(real, (s_own - so).abs(), FAR).argmin(-1)
         pick = torch.where(has_ahead, ahead.to(torch.int8).argmax(-1), nearest).unsqueeze(-1)
-        own_dx = s_own.gather(-1, pick).squeeze(-1) - s.unsqueeze(-1)
-        int_dx = s_int.gather(-1, pick).squeeze(-1) - s.unsqueeze(-2)
+        own_dx = s_own.gather(-1, pick).squeeze(-1) - s_o
+        int_dx = s_int.gather(-1, pick).squeeze(-1) - s_i
         crosses = real.any(-1)
-    same = route.unsqueeze(-1) == route.unsqueeze(-2)
+    same = route_o == route_i
     # Same route: the "intersection" is the intruder itself (signed gap, intruder ahead > 0; see features.py).
-    own_dx = torch.where(same, s.unsqueeze(-2) - s.unsqueeze(-1), torch.where(crosses, own_dx, 0.0))
+    own_dx = torch.where(same, s_i - s_o, torch.where(crosses, own_dx, 0.0))
     int_dx = torch.where(same | ~crosses, 0.0, int_dx)
     return dist, own_dx, int_dx, same, has_ahead & ~same
+
+
+def pair_geometry(sectors, route, s, pos, active):
+    """Pairwise distance and intersection distances; [E, M, M] each (o = row = ownship, i = column)."""
+    return pair_terms(sectors, route.unsqueeze(-1), s.unsqueeze(-1), pos.unsqueeze(-2),
+                      route.unsqueeze(-2), s.unsqueeze(-2), pos.unsqueeze(-3))
 
 
 def qualify(sectors, route, s, pos, active, sel):
@@ -77,7 +88,9 @@ def pack(q, dist, k: int, closest: bool):
         if index.shape[-1] < k:
             index, maskf = _pad(index, k), _pad(maskf, k)
         return index * maskf.long(), maskf
-    slot = torch.where(q > 0, q.cumsum(-1) - 1.0, float(k)).long()  # unqualified go to a spare column k
+    # Unqualified go to a spare column k, and so do those beyond the k-th (the caller then selects by distance).
+    cum = q.cumsum(-1)
+    slot = torch.where((q > 0) & (cum <= k), cum - 1.0, float(k)).long()
     src = torch.arange(m, device=q.device).expand(e, m, m)
     index = torch.zeros(e, m, k + 1, dtype=torch.long, device=q.device).scatter_(-1, slot, src)[..., :k]
     maskf = (torch.arange(k, device=q.device) < q.sum(-1, keepdim=True)).to(q.dtype)
@@ -88,12 +101,11 @@ def _pad(x, k):
     return torch.nn.functional.pad(x, (0, k - x.shape[-1]))
 
 
-def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, closest: bool, los_nm: float):
-    """Select (pack) and featurise: ownship [E, M, 5], intruders [E, M, K, 7], float mask, slot index."""
-    index, maskf = pack(q, dist, k, closest)
+def aircraft_features(sectors, route, s, v, acc, active):
+    """The per-aircraft features [E, M, 4] (goal distance, speed, acceleration, route), zero where inactive."""
     d_goal = sectors.length[route] - s
     local = sectors.route_local[route].to(s.dtype)
-    per_aircraft = torch.stack(
+    return torch.stack(
         [
             d_goal / F.DIST_SCALE_NM,
             (v - F.SPEED_MIN_KT) / (F.SPEED_MAX_KT - F.SPEED_MIN_KT),
@@ -102,8 +114,18 @@ def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, c
         ],
         dim=-1,
     ) * active.unsqueeze(-1)
+
+
+def ownship_features(per_aircraft, active, los_nm: float):
     own = torch.cat([per_aircraft, torch.full_like(per_aircraft[..., :1], los_nm / F.DIST_SCALE_NM)], dim=-1)
-    own = own * active.unsqueeze(-1)
+    return own * active.unsqueeze(-1)
+
+
+def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, closest: bool, los_nm: float):
+    """Select (pack) and featurise: ownship [E, M, 5], intruders [E, M, K, 7], float mask, slot index."""
+    index, maskf = pack(q, dist, k, closest)
+    per_aircraft = aircraft_features(sectors, route, s, v, acc, active)
+    own = ownship_features(per_aircraft, active, los_nm)
     e, m, _ = index.shape
     flat = index.reshape(e, m * k, 1)
     gathered = per_aircraft.gather(1, flat.expand(e, m * k, 4)).view(e, m, k, 4)
@@ -111,3 +133,27 @@ def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, c
     pair = pair.gather(2, index.unsqueeze(-1).expand(e, m, k, 3))
     intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
     return own, intruders, maskf, index
+
+
+def encode_compact(sectors, route, s, v, acc, pos, active, sel, k: int, los_nm: float, w: int):
+    """qualify + encode(closest=False) over the active aircraft only (`compact`, width w): ownship [E, M, 5],
+    intruders [E, M, K, 7], float mask [E, M, K] and the candidate count of each compacted ownship [E, w].
+
+    Every non-zero entry is bit for bit the one of the full computation (the same pair formula on the same
+    aircraft, the same slot order); padding is +0.0 (the full one multiplies slot 0's entries by 0).
+    `pos` is the masked position (pos * active), `active` the float mask.
+    """
+    e, m = route.shape
+    per_aircraft = aircraft_features(sectors, route, s, v, acc, active)
+    own = ownship_features(per_aircraft, active, los_nm)
+    cols, valid = compact(active > 0, w)
+    route_c, s_c = route.gather(1, cols), s.gather(1, cols)
+    pos_c = pos.gather(1, cols.unsqueeze(-1).expand(e, w, 2))
+    q, dist, own_dx, int_dx, count = qualify(sectors, route_c, s_c, pos_c, valid.to(s.dtype), sel)
+    index, maskf = pack(q, dist, k, False)  # [E, w, K]: compacted columns
+    slot = cols.gather(1, index.reshape(e, w * k))  # [E, w * K]: the intruders' slots
+    gathered = per_aircraft.gather(1, slot.unsqueeze(-1).expand(e, w * k, 4)).view(e, w, k, 4)
+    pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM  # [E, w, w, 3]
+    pair = pair.gather(2, index.unsqueeze(-1).expand(e, w, k, 3))
+    intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
+    return own, expand_rows(intruders, cols, valid, m), expand_rows(maskf, cols, valid, m), count
