@@ -1,5 +1,6 @@
 """Whole-episode collection (the paper's protocol, `algo=paper`): every batch is E episodes started together
-and played to their end, each ending exactly once."""
+and played to their end, each ending exactly once. And the weights-only policy files (policies/): they start
+runs (init_from=) but are refused by resume= with the fix."""
 
 from pathlib import Path
 
@@ -47,3 +48,17 @@ def test_whole_episodes_with_worker_processes_is_one_error():
     with pytest.raises(ConfigError, match="collector.workers=0"):
         from atc_torchrl.config import to_train_config
         to_train_config(config("collector.whole_episodes=true", "collector.workers=2"))
+
+
+def test_resume_from_a_weights_only_policy_file_names_init_from(tmp_path):
+    from atc_torchrl.checkpoint import load_checkpoint, save_checkpoint
+
+    run = tmp_path / "run"
+    train(config(*CROSS, "train.iterations=1"), run)
+    ck = load_checkpoint(run / "checkpoints" / "last.pt")
+    small = tmp_path / "policy.pt"
+    save_checkpoint(small, {k: ck[k] for k in ("config", "loss")})
+    with pytest.raises(ConfigError, match="init_from="):
+        train(config(*CROSS, "train.iterations=1", f"resume={small}"), tmp_path / "resumed")
+    result = train(config(*CROSS, "train.iterations=1", f"init_from={small}"), tmp_path / "init")
+    assert result["iterations"] == 1

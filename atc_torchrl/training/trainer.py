@@ -159,6 +159,12 @@ class Trainer:
         if not cfg.resume:
             return None
         ck = load_checkpoint(cfg.resume)
+        lacking = [k for k in ("optim", "rng", "tracker", "counters") if k not in ck]
+        if lacking:  # e.g. a shipped policy (policies/): weights and config only
+            raise ConfigError(
+                f"resume={cfg.resume}: the file holds no training state ({', '.join(lacking)} missing), only "
+                "weights: start a new run from them with init_from= instead"
+            )
         saved = typed(EnvConfig, checkpoint_config(ck, cfg.resume)["env"])
         if saved.aircraft != cfg.env.aircraft:
             raise ConfigError(
