@@ -1,6 +1,6 @@
 """Throughput of the full PPO loop (collection + GAE + update) on the default config, in this process.
 
-    python scripts/benchmark_train.py [--iterations 6] [--warmup 1] [--bf16 auto|true|false] [--workers 0] [overrides ...]
+    python scripts/benchmark_train.py [--iterations 10] [--warmup 4] [--bf16 auto|true|false] [--workers 0] [overrides ...]
     python scripts/benchmark_train.py --iterations 3 model.enc_dim=16 model.hidden_dim=32 +case=B
 
 Runs train() (atc_torchrl/training/trainer.py) on the composed Hydra config (conf/, default case A) for a few
@@ -155,8 +155,10 @@ def compose(overrides: list[str]) -> dict:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--iterations", type=int, default=6, help="PPO iterations in all (default 6)")
-    p.add_argument("--warmup", type=int, default=1, help="first iterations left out of the rates (default 1)")
+    p.add_argument("--iterations", type=int, default=10, help="PPO iterations in all (default 10)")
+    p.add_argument("--warmup", type=int, default=4,
+                   help="first iterations left out of the rates (default 4: the simulator compiles its reset "
+                        "graphs as episodes first end, in the first iterations)")
     p.add_argument("--bf16", choices=("auto", "true", "false"), default=None,
                    help="bfloat16 autocast in the update (algo.bf16; default: the config's); auto: where the "
                         "CPU has native bf16")
