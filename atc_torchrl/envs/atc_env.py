@@ -9,6 +9,7 @@ chosen by env.simulator; everything else (scenario, observation, reward, LOS, st
 from __future__ import annotations
 
 import math
+import time
 import types
 
 import torch
@@ -20,7 +21,8 @@ from atc_torchrl.airspace import SectorSet, resolve_case
 from atc_torchrl.envs import features as F
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.envs.observation import encode, encode_compact, qualify
-from atc_torchrl.envs.separation import FAR, WIDTHS, active_width, closest_approach, separation_compact, separation_reward
+from atc_torchrl.envs.separation import (FAR, WIDTHS, active_width, closest_approach, separation_compact,
+                                         separation_reward)
 from atc_torchrl.envs.simulators import make_simulator
 from atc_torchrl.errors import ConfigError, SimulatorError, report_failure
 from atc_torchrl.sim.base import HOLD
@@ -33,6 +35,26 @@ STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entere
               "los_pairs", "speed_changes", "intruder_overflow")
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
 _new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
+
+
+def _flags_out(d: dict) -> dict:
+    """In a compiled graph, boolean results leave as float 0.0 / 1.0: a compiled CPU kernel writes bool outputs
+    ~8x slower than float ones (measured: eight [1024, 30] bool outputs 3.5 ms, as float + .bool() 0.43 ms)."""
+    if not torch.compiler.is_compiling():
+        return d
+    return {k: v.float() if isinstance(v, torch.Tensor) and v.dtype == torch.bool else v for k, v in d.items()}
+
+
+def _flags_in(d: dict, keys) -> dict:
+    """The other side of _flags_out: these keys back to bool (a no-op for an eager call)."""
+    for k in keys:
+        if d[k].dtype != torch.bool:
+            d[k] = d[k].to(torch.bool)
+    return d
+
+
+STEP_FLAGS = ("entered", "left", "los", "success", "left_now", "entering", "done", "truncated")
+OBS_FLAGS = ("mask", "agent_done", "agent_term", "done", "terminated", "truncated", "over_env", "any_over")
 
 
 class ATCEnv(EnvBase):
@@ -62,10 +84,11 @@ class ATCEnv(EnvBase):
         self._restored = False  # load_state_dict: the next full reset continues the restored episodes
         self._bs1, self._bs2 = torch.Size([num_envs]), torch.Size([num_envs, cfg.aircraft])
         self._all = torch.ones(num_envs, dtype=torch.bool, device=self.device)
-        self.widths = WIDTHS  # compacted widths for the pairwise work (separation.active_width)
+        self.widths = WIDTHS  # widths the pairwise work is compacted to (separation.active_width)
         # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode.
-        # One graph flies a step and observes it (motion, separation, reward, arrivals, intruder selection,
-        # features, statistics); resets observe the new episodes alone (any count of them: dynamic shapes).
+        # A step is two graphs: the step (motion, separation, reward, LOS, departures, arrivals) and the
+        # observation (intruder selection, features, flags, statistics), each specialised to the compacted
+        # width; resets of some episodes observe those alone (any count of them: dynamic shapes).
         compile_ = self.sim.compilable and (cfg.compile is True or (cfg.compile == "auto" and num_envs >= 16))
         self.compiled = compile_
         if compile_:  # batched steps allocate tens of MB each: reuse freed blocks, do not page-fault them in again
@@ -80,7 +103,6 @@ class ATCEnv(EnvBase):
             own = types.FunctionType(f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__)
             return torch.compile(types.MethodType(own, self), dynamic=dynamic)
 
-        # One graph per compacted width (separation.WIDTHS and M); resets of some episodes: any count of them
         self._step_fn = wrap(self._step_tensors)
         self._observe_fn = wrap(self._observe_tensors)
         self._observe_some_fn = wrap(self._observe_tensors, dynamic=True)
@@ -128,7 +150,8 @@ class ATCEnv(EnvBase):
 
     # ----- state -----------------------------------------------------------------------------------------
     def _empty_state(self, n: int | None = None) -> TensorDict:
-        """The whole simulator state as one TensorDict [E] (or [n]): partial resets and checkpoints are one line each."""
+        """The whole simulator state as one TensorDict [E] (or [n]): partial resets and checkpoints are one line
+        each."""
         e, m, dev = self.num_envs if n is None else n, self.m, self.device
 
         def z(dtype, *shape):
@@ -272,9 +295,10 @@ class ATCEnv(EnvBase):
         others' rows are the last observation's. None when the batch's selection rule changes (-> observe all)."""
         n = idx.numel()
         sub = {k: fresh.get(k) for k in STATE_KEYS}
-        none = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        o = self._observe_some_fn(sub, none, none, torch.ones(n, dtype=torch.bool, device=self.device),
+        done, truncated = (torch.zeros(n, 1, dtype=torch.bool, device=self.device) for _ in range(2))
+        o = self._observe_some_fn(sub, done, truncated, torch.ones(n, dtype=torch.bool, device=self.device),
                                   active_width(sub["entered"] & ~sub["left"], self.widths))
+        _flags_in(o, OBS_FLAGS)
         closest = bool(o["any_over"]) or bool((self._over_env & keep).any())
         if closest != self._obs_closest:
             return None
@@ -300,14 +324,17 @@ class ATCEnv(EnvBase):
         action = tensordict.get(("agents", "action"))
         tensors = {k: st.get(k) for k in STATE_KEYS}
         step = self._step_tensors if self.sim.recording else self._step_fn  # recording: Python side effects
-        new, reward, left_now, entering, done, truncated = step(tensors, action, active_width(self.active, self.widths))
-        for k, v in new.items():
-            st.set(k, v)
-        self.sim.update(st, left_now, entering)
+        new, x = step(tensors, action, active_width(self.active, self.widths))
+        _flags_in(new, STEP_FLAGS[:4])
+        _flags_in(x, STEP_FLAGS[4:])
+        for k, v in new.items():  # the graph's fresh tensors, of the state's shapes: no validation needed
+            st._set_str(k, v, inplace=False, validated=True, non_blocking=False)
+        self.sim.update(st, x["left_now"], x["entering"])
         # A second graph: inside one, the compiler recomputes the per-aircraft motion inside the pairwise loops.
-        o = self._observe_fn({**tensors, **new}, done, truncated, self._all, active_width(new["entered"] & ~new["left"], self.widths))
-        st.set("intruder_overflow", o["overflow"])
-        obs, out = self._finish(o, reward)
+        w = active_width(new["entered"] & ~new["left"], self.widths)
+        o = _flags_in(self._observe_fn({**tensors, **new}, x["done"], x["truncated"], self._all, w), OBS_FLAGS)
+        st._set_str("intruder_overflow", o["overflow"], inplace=False, validated=True, non_blocking=False)
+        obs, out = self._finish(o, x["reward"])
         self._obs, self._obs_of = obs, self._fingerprint()
         self._obs_closest, self._over_env = self._selection
         return out
@@ -354,7 +381,26 @@ class ATCEnv(EnvBase):
         )
         episode_done = (entered & left).all(-1, keepdim=True)
         truncated = (t >= self.max_steps).unsqueeze(-1) & ~episode_done  # a safety net; never reached
-        return new, reward.unsqueeze(-1), left_now, entering, episode_done | truncated, truncated
+        extra = dict(reward=reward.unsqueeze(-1), left_now=left_now, entering=entering, done=episode_done | truncated,
+                     truncated=truncated)
+        return _flags_out(new), _flags_out(extra)
+
+    def precompile(self) -> float:
+        """Compile now every graph a step of this batch can use (one per compacted width, `widths` and M),
+        rather than at the first step that meets each width: for timing, or a run that must not stall.
+        Uses freshly drawn episodes and leaves the env as it was (the graphs are pure). -> seconds spent."""
+        if not self.compiled:
+            return 0.0
+        t0 = time.perf_counter()
+        saved = self.rng.get_state()
+        st = {k: v for k, v in self._new_episodes(self.num_envs).items()}  # few active: every width fits
+        self.rng.set_state(saved)
+        done, truncated = (torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device) for _ in range(2))
+        hold = torch.full((self.num_envs, self.m), HOLD, dtype=torch.long, device=self.device)
+        for w in sorted({*(w for w in self.widths if w < self.m), self.m}):
+            self._step_fn(st, hold, w)
+            self._observe_fn(st, done, truncated, self._all, w)  # (two tensors: the graphs guard on aliasing)
+        return time.perf_counter() - t0
 
     def observe(self) -> TensorDict:
         """The observation of the traffic as it is now, with no side effect: what a policy needs to advise a
@@ -372,6 +418,7 @@ class ATCEnv(EnvBase):
             count_overflow = self._all if count_overflow else ~self._all
         o = self._observe_fn({k: st.get(k) for k in STATE_KEYS}, episode_done, truncated, count_overflow,
                              active_width(self.active, self.widths))
+        _flags_in(o, OBS_FLAGS)
         if update:
             st.set("intruder_overflow", o["overflow"])
         return self._finish(o)[0]
@@ -401,7 +448,7 @@ class ATCEnv(EnvBase):
         # An aircraft is done from the step it leaves; a truncated episode ends every slot (no bootstrapping
         # into the next episode), but only a departure is terminal.
         agent_term = st["left"].unsqueeze(-1).clone()
-        return dict(
+        return _flags_out(dict(
             observation=own, intruders=intruders, intruder_maskf=maskf, mask=active, position=pos,
             agent_done=agent_term | truncated.unsqueeze(-1), agent_term=agent_term,
             done=episode_done.clone(), terminated=episode_done & ~truncated, truncated=truncated.clone(),
@@ -409,7 +456,7 @@ class ATCEnv(EnvBase):
             speed_changes=st["speed_changes"].clone(), aircraft=torch.full((n,), m, dtype=torch.long, device=s.device),
             intruder_overflow=overflow.clone(), steps=st["t"].clone(),
             overflow=overflow, over_env=over.any(-1), any_over=over.any(),
-        )
+        ))
 
     def _closest_tensors(self, st: dict):
         """The closest-K selection (the rare steps where some ownship of the batch has more than K candidates):
@@ -439,7 +486,8 @@ class ATCEnv(EnvBase):
         bs1 = self._bs1 if n == self.num_envs else torch.Size([n])
         bs2 = self._bs2 if n == self.num_envs else torch.Size([n, self.m])
 
-        o["intruder_mask"] = o["intruder_maskf"] > 0  # here: a bool output of a compiled kernel is ~30x slower
+        # 0.0 / 1.0 -> bool here: a compiled kernel's bool output is ~4x slower (and `> 0` ~5x slower than this)
+        o["intruder_mask"] = o["intruder_maskf"].to(torch.bool)
 
         def build(with_reward):
             agents = {k: o[k] for k in OBS_KEYS}
@@ -448,7 +496,8 @@ class ATCEnv(EnvBase):
                 agents["reward"] = reward
             stats = {**sim_stats, **{k: o[k] for k in STAT_KEYS}}
             return _new_td(
-                {"agents": _new_td(agents, batch_size=bs2, device=dev), "stats": _new_td(stats, batch_size=bs1, device=dev),
+                {"agents": _new_td(agents, batch_size=bs2, device=dev),
+                 "stats": _new_td(stats, batch_size=bs1, device=dev),
                  "done": o["done"], "terminated": o["terminated"], "truncated": o["truncated"]},
                 batch_size=bs1, device=dev,
             )

@@ -146,7 +146,7 @@ def encode_compact(sectors, route, s, v, acc, pos, active, sel, k: int, los_nm: 
     e, m = route.shape
     per_aircraft = aircraft_features(sectors, route, s, v, acc, active)
     own = ownship_features(per_aircraft, active, los_nm)
-    cols, valid = compact(active > 0, w)
+    cols, valid, _ = compact(active > 0, w)
     route_c, s_c = route.gather(1, cols), s.gather(1, cols)
     pos_c = pos.gather(1, cols.unsqueeze(-1).expand(e, w, 2))
     q, dist, own_dx, int_dx, count = qualify(sectors, route_c, s_c, pos_c, valid.to(s.dtype), sel)

@@ -39,7 +39,7 @@ def separation_reward(d: torch.Tensor, los_nm: float, alpha: float, delta: float
     return torch.where(d < los_nm, -1.0, torch.where(d < radius_nm, shaped, torch.zeros_like(d)))
 
 
-WIDTHS = (8, 16)  # compacted widths (measured, case A at E = 1024: wider ones gain nothing over all M slots)
+WIDTHS = (8, 12, 16, 20, 24)  # compacted widths (case A, E = 1024: at most 18 of 30 active; width 30 = all slots)
 
 
 def active_width(active: torch.Tensor, widths=None) -> int:
@@ -51,7 +51,8 @@ def active_width(active: torch.Tensor, widths=None) -> int:
 
 
 def compact(active: torch.Tensor, w: int):
-    """The active slots of each episode, in slot order, as columns 0..n-1 of [E, w]: (slot index, valid).
+    """The active slots of each episode, in slot order, as columns 0..n-1 of [E, w]: (slot of each column,
+    valid column, column of each slot [E, M] with w for an inactive one).
 
     Everything pairwise involves active aircraft only (the rest is masked), and an episode has few of them
     at a time (case A, 1024 episodes: at most 18 of 30): pairwise work on [E, w, w] instead of [E, M, M].
@@ -59,16 +60,16 @@ def compact(active: torch.Tensor, w: int):
     Columns past an episode's count are not valid (slot 0 stands in for them: read, never written back).
     """
     e, m = active.shape
-    rank = active.to(torch.long).cumsum(-1) - 1
-    col = torch.where(active, rank, w)  # inactive slots go to a spare column w
+    col = torch.where(active, active.to(torch.long).cumsum(-1) - 1, w)  # inactive slots: a spare column w
     slots = torch.arange(m, device=active.device).expand(e, m)
     index = torch.zeros(e, w + 1, dtype=torch.long, device=active.device).scatter_(1, col, slots)[:, :w]
     valid = torch.arange(w, device=active.device) < active.sum(-1, keepdim=True)
-    return index * valid, valid
+    return index * valid, valid, col
 
 
 def expand_rows(values: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, m: int, fill=0.0):
-    """[E, w, ...] rows at compacted columns -> [E, M, ...] rows at their slots, `fill` elsewhere."""
+    """[E, w, ...] rows at compacted columns -> [E, M, ...] rows at their slots, `fill` elsewhere (a scatter
+    into a spare row for the invalid columns; measured faster here than gathering every output row)."""
     e, w = index.shape
     rows = torch.where(valid, index + m * torch.arange(e, device=index.device).unsqueeze(-1), e * m)  # spare: e*m
     out = torch.full((e * m + 1, *values.shape[2:]), fill, dtype=values.dtype, device=values.device)
@@ -81,7 +82,7 @@ def separation_compact(p0, p1, active, los_pairs, los_nm: float, w: int):
     any other over the step [E, M] (FAR without one) and the distinct LOS pairs so far [E, M, M]. The same
     values as on all pairs: a pair with an inactive aircraft is never closer than FAR nor a new LOS pair."""
     e, m = active.shape
-    cols, valid = compact(active, w)
+    cols, valid, _ = compact(active, w)
     p0_c = p0.gather(1, cols.unsqueeze(-1).expand(e, w, 2))
     p1_c = p1.gather(1, cols.unsqueeze(-1).expand(e, w, 2))
     dpair = closest_approach(p0_c, p1_c, valid.to(p0.dtype))  # [E, w, w]
