@@ -53,6 +53,13 @@ def _flags_in(d: dict, keys) -> dict:
     return d
 
 
+def _traffic(st: dict):
+    """The active aircraft of a state (bool and float masks) and their positions, zero where inactive."""
+    active = st["entered"] & ~st["left"]
+    activef = active.to(torch.float32)
+    return active, activef, st["pos"] * activef.unsqueeze(-1)
+
+
 STEP_FLAGS = ("entered", "left", "los", "success", "left_now", "entering", "done", "truncated")
 OBS_FLAGS = ("mask", "agent_done", "agent_term", "done", "terminated", "truncated", "over_env", "any_over")
 
@@ -84,7 +91,6 @@ class ATCEnv(EnvBase):
         self._restored = False  # load_state_dict: the next full reset continues the restored episodes
         self._bs1, self._bs2 = torch.Size([num_envs]), torch.Size([num_envs, cfg.aircraft])
         self._all = torch.ones(num_envs, dtype=torch.bool, device=self.device)
-        self.widths = WIDTHS  # widths the pairwise work is compacted to (separation.active_width)
         # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode.
         # A step is two graphs: the step (motion, separation, reward, LOS, departures, arrivals) and the
         # observation (intruder selection, features, flags, statistics), each specialised to the compacted
@@ -297,7 +303,7 @@ class ATCEnv(EnvBase):
         sub = {k: fresh.get(k) for k in STATE_KEYS}
         done, truncated = (torch.zeros(n, 1, dtype=torch.bool, device=self.device) for _ in range(2))
         o = self._observe_some_fn(sub, done, truncated, torch.ones(n, dtype=torch.bool, device=self.device),
-                                  active_width(sub["entered"] & ~sub["left"], self.widths))
+                                  active_width(sub["entered"] & ~sub["left"]))
         _flags_in(o, OBS_FLAGS)
         closest = bool(o["any_over"]) or bool((self._over_env & keep).any())
         if closest != self._obs_closest:
@@ -324,14 +330,14 @@ class ATCEnv(EnvBase):
         action = tensordict.get(("agents", "action"))
         tensors = {k: st.get(k) for k in STATE_KEYS}
         step = self._step_tensors if self.sim.recording else self._step_fn  # recording: Python side effects
-        new, x = step(tensors, action, active_width(self.active, self.widths))
+        new, x = step(tensors, action, active_width(self.active))
         _flags_in(new, STEP_FLAGS[:4])
         _flags_in(x, STEP_FLAGS[4:])
         for k, v in new.items():  # the graph's fresh tensors, of the state's shapes: no validation needed
             st._set_str(k, v, inplace=False, validated=True, non_blocking=False)
         self.sim.update(st, x["left_now"], x["entering"])
         # A second graph: inside one, the compiler recomputes the per-aircraft motion inside the pairwise loops.
-        w = active_width(new["entered"] & ~new["left"], self.widths)
+        w = active_width(new["entered"] & ~new["left"])
         o = _flags_in(self._observe_fn({**tensors, **new}, x["done"], x["truncated"], self._all, w), OBS_FLAGS)
         st._set_str("intruder_overflow", o["overflow"], inplace=False, validated=True, non_blocking=False)
         obs, out = self._finish(o, x["reward"])
@@ -386,7 +392,7 @@ class ATCEnv(EnvBase):
         return _flags_out(new), _flags_out(extra)
 
     def precompile(self) -> float:
-        """Compile now every graph a step of this batch can use (one per compacted width, `widths` and M),
+        """Compile now every graph a step of this batch can use (one per compacted width, WIDTHS and M),
         rather than at the first step that meets each width: for timing, or a run that must not stall.
         Uses freshly drawn episodes and leaves the env as it was (the graphs are pure). -> seconds spent."""
         if not self.compiled:
@@ -397,7 +403,7 @@ class ATCEnv(EnvBase):
         self.rng.set_state(saved)
         done, truncated = (torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device) for _ in range(2))
         hold = torch.full((self.num_envs, self.m), HOLD, dtype=torch.long, device=self.device)
-        for w in sorted({*(w for w in self.widths if w < self.m), self.m}):
+        for w in sorted({*(w for w in WIDTHS if w < self.m), self.m}):
             self._step_fn(st, hold, w)
             self._observe_fn(st, done, truncated, self._all, w)  # (two tensors: the graphs guard on aliasing)
         return time.perf_counter() - t0
@@ -417,7 +423,7 @@ class ATCEnv(EnvBase):
         if not isinstance(count_overflow, torch.Tensor):  # one graph for every case: always a mask
             count_overflow = self._all if count_overflow else ~self._all
         o = self._observe_fn({k: st.get(k) for k in STATE_KEYS}, episode_done, truncated, count_overflow,
-                             active_width(self.active, self.widths))
+                             active_width(self.active))
         _flags_in(o, OBS_FLAGS)
         if update:
             st.set("intruder_overflow", o["overflow"])
@@ -428,9 +434,7 @@ class ATCEnv(EnvBase):
         flags and statistics of the state `st` [n]; "any_over": some ownship has more than K candidates (then
         the caller selects by distance)."""
         cfg, k = self.cfg, self.k
-        active = st["entered"] & ~st["left"]
-        activef = active.to(torch.float32)
-        pos = st["pos"] * activef.unsqueeze(-1)
+        active, activef, pos = _traffic(st)
         route, s = st["route"], st["s"]
         if cfg.selection.same_route_max is None and w < self.m:  # few aircraft active: pairs of those only
             own, intruders, maskf, count = encode_compact(self.sectors, route, s, st["v"], st["acc"], pos, activef,
@@ -443,8 +447,6 @@ class ATCEnv(EnvBase):
         # count_overflow: a [n] mask of the episodes whose observation is new (all of them after a step)
         overflow = st["intruder_overflow"] + (count - k).clamp(min=0).sum(-1).long() * count_overflow
         n, m = active.shape
-        if truncated is None:
-            truncated = torch.zeros_like(episode_done)
         # An aircraft is done from the step it leaves; a truncated episode ends every slot (no bootstrapping
         # into the next episode), but only a departure is terminal.
         agent_term = st["left"].unsqueeze(-1).clone()
@@ -462,9 +464,7 @@ class ATCEnv(EnvBase):
         """The closest-K selection (the rare steps where some ownship of the batch has more than K candidates):
         intruders [n, M, K, 7] and their mask."""
         cfg = self.cfg
-        active = st["entered"] & ~st["left"]
-        activef = active.to(torch.float32)
-        pos = st["pos"] * activef.unsqueeze(-1)
+        active, activef, pos = _traffic(st)
         route, s = st["route"], st["s"]
         q, dist, own_dx, int_dx, _ = qualify(self.sectors, route, s, pos, activef, cfg.selection)
         _, intruders, maskf, _ = encode(self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx, int_dx,

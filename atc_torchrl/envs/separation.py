@@ -42,12 +42,12 @@ def separation_reward(d: torch.Tensor, los_nm: float, alpha: float, delta: float
 WIDTHS = (8, 12, 16, 20, 24)  # compacted widths (case A, E = 1024: at most 18 of 30 active; width 30 = all slots)
 
 
-def active_width(active: torch.Tensor, widths=None) -> int:
-    """The width to compact `active` [E, M] to: the smallest of `widths` that holds the most active slots of
+def active_width(active: torch.Tensor) -> int:
+    """The width to compact `active` [E, M] to: the smallest of WIDTHS that holds the most active slots of
     any episode, or M (no compaction). Few distinct values: a compiled graph is specialised to each."""
     m = active.shape[-1]
     n = int(active.sum(-1).max()) if active.numel() else 0
-    return next((w for w in (WIDTHS if widths is None else widths) if n <= w < m), m)
+    return next((w for w in WIDTHS if n <= w < m), m)
 
 
 def compact(active: torch.Tensor, w: int):
