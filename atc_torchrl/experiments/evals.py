@@ -1,0 +1,140 @@
+"""Evaluations: each one a `python -m atc_torchrl.evaluate` command line, run through that CLI (in this
+process or a worker), its result kept in <out>/evals/<label>/ (result.json, episodes.csv, args.json).
+
+An evaluation is done when its args.json records the same arguments and the same training iteration of the
+checkpoint it played (a job resumed and trained further is evaluated again); otherwise it runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from atc_torchrl.experiments.budgets import Options
+from atc_torchrl.experiments.jobs import Job, job_result, load_result, run_dir
+from atc_torchrl.experiments.pool import Outcome, execute
+from atc_torchrl.experiments.report import write_json
+
+log = logging.getLogger("atc_torchrl")
+
+# The two LOS conventions of the performance table: the project's physical default, and the authors' (LOS
+# with the nearest selected intruder at the decision instants, intruders by the paper's selection rule alone)
+CONVENTIONS = {"project": (), "paper": ("env.los_mode=instant_relevant", "env.selection.radius_nm=0")}
+
+
+@dataclass(frozen=True)
+class Eval:
+    label: str  # its folder under <out>/evals/
+    argv: tuple  # the arguments of python -m atc_torchrl.evaluate
+    source: str | None = None  # the job whose checkpoint it plays (done first)
+
+    @property
+    def name(self) -> str:
+        return f"eval {self.label}"
+
+    def command(self) -> str:
+        return "python -m atc_torchrl.evaluate " + " ".join(self.argv)
+
+
+def bluesky_installed() -> bool:
+    return importlib.util.find_spec("bluesky") is not None
+
+
+def eval_dir(out: Path, label: str) -> Path:
+    return Path(out) / "evals" / label
+
+
+def weights_path(out: Path, job: Job, weights: str = "last") -> Path:
+    return run_dir(out, job.name) / "checkpoints" / f"{weights}.pt"
+
+
+def best_differs(out: Path, job: Job) -> bool:
+    """Whether the job's best.pt holds other weights than its last.pt (chosen at an earlier iteration)."""
+    r = job_result(out, job) or {}
+    best = r.get("best") or {}
+    return bool(best.get("path")) and best.get("iteration") != r.get("iterations")
+
+
+def checkpoint_eval(opts: Options, job: Job, weights: str = "last", setting: str = "project", extra=(),
+                    tag: str = "", episodes: int | None = None) -> Eval:
+    """A job's checkpoint on fresh episodes (budget.eval_episodes), greedy and sampled (unless `extra` says)."""
+    b = opts.budget
+    argv = (f"checkpoint={weights_path(opts.out, job, weights)}", f"episodes={episodes or b.eval_episodes}", *b.eval,
+            *CONVENTIONS[setting], *extra)
+    return Eval(f"{job.name}_{weights}_{setting}" + (f"_{tag}" if tag else ""), argv, job.name)
+
+
+def scripted_eval(opts: Options, policy: str, case: str, setting: str = "project", extra=(), tag: str = "",
+                  episodes: int | None = None) -> Eval:
+    b = opts.budget
+    argv = (f"policy={policy}", f"case={case}", f"aircraft={b.aircraft}", f"episodes={episodes or b.eval_episodes}",
+            *b.eval,
+            *CONVENTIONS[setting], *extra)
+    return Eval(f"{policy}_{case}_{setting}" + (f"_{tag}" if tag else ""), argv)
+
+
+def scripted_policies(bluesky: bool) -> list[str]:
+    """The evaluation CLI's scripted policies, read now (others may be added there); mvp needs BlueSky."""
+    from atc_torchrl.evaluation import cli
+
+    return [p for p in cli.SCRIPTED if bluesky or p != "mvp"]
+
+
+def _stamp(out: Path, ev: Eval) -> dict:
+    """What the cached result must match: the arguments, and the trained iteration of the source checkpoint."""
+    iterations = None
+    if ev.source is not None:
+        r = load_result(run_dir(out, ev.source) / "result.json") or {}
+        iterations = r.get("iterations")
+    return {"argv": list(ev.argv), "source_iterations": iterations}
+
+
+def eval_result(out: Path, ev: Eval) -> dict | None:
+    """The evaluation's result.json when it is current, else None."""
+    d = eval_dir(out, ev.label)
+    if load_result(d / "args.json") != _stamp(out, ev):
+        return None
+    return load_result(d / "result.json")
+
+
+def _evaluate(ev: Eval, out: str) -> Outcome:
+    """Run the evaluation CLI on ev.argv (its table and result line captured), record args.json."""
+    from atc_torchrl.evaluation.cli import main
+
+    d = eval_dir(Path(out), ev.label)
+    buf = io.StringIO()
+    stderr = sys.stderr
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(buf):
+            code = main([*ev.argv, f"out={d}", "progress=false"])
+    finally:
+        for h in logging.getLogger("atc_torchrl").handlers:  # the CLI binds its log to the stderr of the call
+            if getattr(h, "stream", None) is buf:
+                h.stream = stderr
+    errors = [line for line in buf.getvalue().splitlines() if line.startswith("error:")]
+    result = load_result(d / "result.json")
+    if code != 0 or errors or result is None:
+        return Outcome(ev.name, False, errors[-1] if errors else f"exit code {code}; {ev.command()}")
+    write_json(d / "args.json", _stamp(Path(out), ev))
+    scores = ", ".join(f"{m} {result[m]['score_mean']:.3f} +- {result[m]['score_std']:.3f}" for m in result["modes"])
+    return Outcome(ev.name, True, f"{result['episodes']} episodes: {scores}")
+
+
+def run_evals(opts: Options, evals: list[Eval], ok: dict) -> dict[str, bool]:
+    """Run the evaluations not yet current (each once) -> {name: done}, jobs' outcomes in `ok` included."""
+    unique = {e.label: e for e in evals}
+    todo = []
+    for ev in unique.values():
+        if eval_result(opts.out, ev) is not None:
+            ok[ev.name] = True
+        else:
+            todo.append(ev)
+    if todo:
+        log.info("%d evaluations to run (%d current ones kept)", len(todo), len(unique) - len(todo))
+    return execute(todo, opts.jobs, lambda e: (_evaluate, (e, str(opts.out))), lambda e: e.source, ok)
+

@@ -1,0 +1,195 @@
+"""Training jobs: (variant, case, seed, overrides) in a stable folder <out>/runs/<variant>_<case>_s<seed>[_tag]/.
+
+A job whose result.json exists is done (skipped); one whose checkpoints/last.pt exists is resumed (resume=,
+which continues counters, optimiser, RNG streams and episodes); otherwise it starts. Each runs through the
+project's own config composition (conf/ with Hydra's compose API, to_train_config) and
+atc_torchrl.training.trainer.train, in this process (jobs=1) or in spawned worker processes, one torch
+thread each. A job that fails is one line; the others go on.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import atc_torchrl
+from atc_torchrl.experiments.budgets import Options
+from atc_torchrl.experiments.pool import Outcome, execute
+from atc_torchrl.experiments.report import write_json
+from atc_torchrl.training.trainer import Hook
+
+log = logging.getLogger("atc_torchrl")
+
+CONF = Path(atc_torchrl.__file__).resolve().parents[1] / "conf"  # the repository's Hydra configs (train.py's)
+PROGRESS_S = 60.0  # seconds between a running job's progress lines
+
+
+@dataclass(frozen=True)
+class Job:
+    variant: str
+    case: str
+    seed: int
+    overrides: tuple  # Hydra overrides of conf/config.yaml (train.py's syntax), without resume=
+    tag: str = ""
+    after: str | None = None  # a job that must be done first (its weights start this one: init_from=)
+
+    @property
+    def name(self) -> str:
+        return f"{self.variant}_{self.case}_s{self.seed}" + (f"_{self.tag}" if self.tag else "")
+
+    def identity(self) -> dict:
+        """What makes two jobs the same run (paths left out: an output folder may move between sessions)."""
+        return {"name": self.name, "after": self.after,
+                "overrides": [o for o in self.overrides if not o.startswith("init_from=")]}
+
+    def command(self, out: Path) -> str:
+        """The equivalent train.py command."""
+        return "python train.py " + " ".join([*self.overrides, f"hydra.run.dir={run_dir(out, self.name)}"])
+
+
+def run_dir(out: Path, name: str) -> Path:
+    return Path(out) / "runs" / name
+
+
+def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "", init_from: "Job | None" = None,
+                 episodes_case: str | None = None) -> Job:
+    """The job of a variant on a case, trained as the paper trained it (baselines: psi = opts.psi_baselines)."""
+    b = opts.budget
+    psi = opts.psi(variant)
+    overrides = [f"+case={case}", f"model={variant}", f"seed={seed}", f"train.episodes={b.episodes[episodes_case or case]}",
+                 "convergence.stop=true", "train.eval_episodes=0", "threads=1", "logger.wandb.enabled=false", *b.train]
+    if variant != "d2mav_a":
+        overrides.append(f"env.reward.psi={psi:g}")
+        if psi != 0:  # not the paper's setting: a folder of its own
+            tag = "_".join(filter(None, [tag, f"psi{psi:g}"]))
+    if init_from is not None:
+        overrides.append(f"init_from={run_dir(opts.out, init_from.name) / 'checkpoints' / 'last.pt'}")
+    return Job(variant, case, seed, tuple(overrides), tag, init_from.name if init_from else None)
+
+
+def load_result(path: Path) -> dict | None:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def job_result(out: Path, job: Job) -> dict | None:
+    """The finished job's result.json (the trainer's result plus the job's identity), or None."""
+    return load_result(run_dir(out, job.name) / "result.json")
+
+
+def job_state(out: Path, job: Job) -> str:
+    """done | stale (done, with other settings) | resumable | new."""
+    d = run_dir(out, job.name)
+    result = load_result(d / "result.json")
+    if result is not None:
+        return "done" if result.get("job") == job.identity() else "stale"
+    return "resumable" if (d / "checkpoints" / "last.pt").is_file() else "new"
+
+
+class Progress(Hook):
+    """A line per job every PROGRESS_S seconds (worker processes run without progress bars)."""
+
+    def __init__(self, name: str, budget: int):
+        self.name, self.budget, self.t = name, budget, time.monotonic()
+
+    def on_phase_end(self, trainer, phase, value):
+        if phase == "log" and time.monotonic() - self.t >= PROGRESS_S:
+            self.t = time.monotonic()
+            t = trainer.tracker
+            log.info("job %s: %d / %d episodes, rolling score %.3f, %.0f s", self.name, t.episodes, self.budget,
+                     t.rolling(), trainer.counters["wall_s"])
+
+
+def summary_line(result: dict) -> str:
+    n = result["episodes"]
+    conv = result.get("converged_at_episode")
+    what = f"converged at episode {conv:,}" if conv else f"not converged within {n:,} episodes"
+    return f"{what}, rolling score {result['score_rolling']}, {result['wall_s']:.0f} s"
+
+
+def _train(job: Job, out: str) -> Outcome:
+    """Run one job (in this process or a worker): compose conf/ with its overrides, train, write result.json."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from atc_torchrl.cli import compose_error
+    from atc_torchrl.config import to_train_config
+    from atc_torchrl.errors import ConfigError
+    from atc_torchrl.training.trainer import train
+
+    d = run_dir(Path(out), job.name)
+    last = d / "checkpoints" / "last.pt"
+    overrides = list(job.overrides)
+    if last.is_file():
+        overrides.append(f"resume={last}")
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+            cfg = compose("config", overrides=overrides)
+    except Exception as exc:  # Hydra's override errors
+        return Outcome(job.name, False, f"bad overrides: {compose_error(exc)}")
+    finally:
+        GlobalHydra.instance().clear()
+    log.info("job %s: %s", job.name, f"resumed from {last}" if last.is_file() else "started")
+    try:
+        cfg = to_train_config(cfg)
+        result = train(cfg, d, hooks=[Progress(job.name, cfg.train.episodes)])
+    except ConfigError as exc:
+        return Outcome(job.name, False, f"error: {exc}")
+    result = write_json(d / "result.json", {"job": job.identity(), **result})
+    return Outcome(job.name, True, summary_line(result))
+
+
+def run_jobs(opts: Options, jobs: list[Job]) -> dict[str, bool]:
+    """Run the jobs not yet done (each once, dependencies first) -> {name: done}."""
+    unique = {j.name: j for j in jobs}
+    ok, todo = {}, []
+    for name, job in unique.items():
+        state = job_state(opts.out, job)
+        if state == "done":
+            ok[name] = True
+            log.info("job %s: done (%s), skipped", name, summary_line(job_result(opts.out, job)))
+        elif state == "stale":
+            ok[name] = False
+            log.info("job %s: failed: %s holds a run with other settings; delete that folder or give another "
+                     "--out", name, run_dir(opts.out, name))
+        else:
+            todo.append(job)
+    if todo:
+        if opts.jobs > 1:
+            os.environ["TQDM_DISABLE"] = "1"  # the workers' progress is the jobs' periodic lines
+        ok.update(execute(todo, opts.jobs, lambda j: (_train, (j, str(opts.out))), lambda j: j.after, ok))
+    return ok
+
+
+def grid(opts: Options, variants=None, cases=None) -> list[Job]:
+    """The jobs of every variant x case x seed (default: the command's)."""
+    return [training_job(opts, v, c, s) for v in (variants or opts.variants) for c in (cases or opts.cases)
+            for s in opts.seeds]
+
+
+def training_scores(out: Path, job: Job) -> list[int]:
+    """The job's training episode scores in the paper's order (its last.pt tracker); [] before any."""
+    from atc_torchrl.checkpoint import load_checkpoint
+    from atc_torchrl.errors import ConfigError
+
+    path = run_dir(out, job.name) / "checkpoints" / "last.pt"
+    try:
+        return load_checkpoint(path)["tracker"]["stats"]["score"].tolist()
+    except (ConfigError, KeyError):
+        return []
+
+
+def converged_text(result: dict | None) -> str:
+    """'1,076' or 'not within 4,000 (rolling 29.1)' for a done job; a dash for none."""
+    if not result:
+        return "—"
+    if result.get("converged_at_episode"):
+        return f"{result['converged_at_episode']:,}"
+    return f"not within {result['episodes']:,} (rolling {result['score_rolling']:.2f})"

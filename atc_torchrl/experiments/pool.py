@@ -1,0 +1,103 @@
+"""Run tasks (training jobs, evaluations) one at a time in this process or in spawned worker processes.
+
+Each task is one line when it starts (the task's own log) and one when it ends: done with its summary, or
+failed with the reason; a failure never stops the others. A task may wait for another (`after`): it starts
+once that one is done, and fails at once if that one failed. Ctrl-C (SIGINT reaches the workers too, whose
+training saves checkpoints/last.pt) ends the command after the running tasks have stopped.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing as mp
+from dataclasses import dataclass
+from typing import Callable
+
+log = logging.getLogger("atc_torchrl")
+
+
+@dataclass
+class Outcome:
+    name: str
+    ok: bool
+    line: str  # the summary (done) or the reason (failed)
+
+
+def _init_worker():
+    import torch
+
+    from atc_torchrl.utils.report import setup_logging
+
+    torch.set_num_threads(1)  # two runs at once with one thread each use both cores
+    setup_logging()
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
+def _report(o: Outcome, ok: dict):
+    ok[o.name] = o.ok
+    log.info("%s: %s: %s", o.name, "done" if o.ok else "failed", o.line)
+
+
+def _failure(name: str, exc: BaseException) -> Outcome:
+    from atc_torchrl.errors import Interrupted
+
+    if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+        raise exc
+    first = (str(exc).strip().splitlines() or [""])[0]
+    return Outcome(name, False, f"{type(exc).__name__}: {first}")
+
+
+def execute(tasks: list, workers: int, call: Callable, after: Callable, ok: dict) -> dict[str, bool]:
+    """Run `tasks` (each with a .name); call(task) -> (fn, args) (fn at module level, returning an Outcome);
+    after(task) -> the name of the task it waits for, or None. `ok` holds the outcomes known before
+    ({name: done}); returns it with these tasks' added."""
+    pending, names = list(tasks), {t.name for t in tasks}
+
+    def ready():
+        out = []
+        for t in list(pending):
+            dep = after(t)
+            if dep is None or ok.get(dep):
+                out.append(t)
+            elif dep in ok or dep not in names:  # failed, or not among these tasks
+                pending.remove(t)
+                _report(Outcome(t.name, False, f"{dep} is not done"), ok)
+        return out
+
+    if workers <= 1:
+        while pending:
+            batch = ready()
+            if not batch:
+                break
+            for t in batch:
+                pending.remove(t)
+                fn, args = call(t)
+                try:
+                    outcome = fn(*args)
+                except Exception as exc:  # noqa: BLE001 - one line, the others go on
+                    outcome = _failure(t.name, exc)
+                _report(outcome, ok)
+        return ok
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+        running = {}
+        try:
+            while pending or running:
+                for t in ready():
+                    pending.remove(t)
+                    fn, args = call(t)
+                    running[pool.submit(fn, *args)] = t
+                if not running:
+                    break
+                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for f in done:
+                    t = running.pop(f)
+                    try:
+                        outcome = f.result()
+                    except Exception as exc:  # noqa: BLE001 - a worker's exception or a dead worker
+                        outcome = _failure(t.name, exc)
+                    _report(outcome, ok)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # running training saves last.pt on the signal
+            raise
+    return ok

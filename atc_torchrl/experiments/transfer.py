@@ -1,0 +1,61 @@
+"""Transfer: case D (every episode one of A, B, C) trained from case C's D2MAV-A weights against from
+scratch: episodes to convergence (the paper: 908 against 37,172) and both learning curves."""
+
+from __future__ import annotations
+
+from atc_torchrl.experiments.budgets import Options
+from atc_torchrl.experiments.jobs import Job, converged_text, job_result, training_job, training_scores
+from atc_torchrl.experiments.report import curves_png, folder, md_table, paper, write_outputs
+
+NAME = "transfer"
+TITLE = "Transfer to case D: from case C's weights against from scratch"
+
+
+def budget_text(opts: Options) -> str:
+    b = opts.budget
+    return f"case D: {b.episodes['D']:,} episodes each (case C's job: {b.episodes['C']:,}); --cases does not apply"
+
+
+def _jobs(opts: Options, seed: int) -> dict[str, Job]:
+    source = training_job(opts, "d2mav_a", "C", seed)
+    return {"source": source,
+            "scratch": training_job(opts, "d2mav_a", "D", seed),
+            "from C": training_job(opts, "d2mav_a", "D", seed, tag="fromC", init_from=source)}
+
+
+def jobs(opts: Options) -> list[Job]:
+    return [j for s in opts.seeds for j in _jobs(opts, s).values()]
+
+
+def evals(opts: Options) -> list:
+    return []
+
+
+def report(opts: Options):
+    b, d = opts.budget, folder(opts, NAME)
+    published = paper()["transfer_case_D"]
+    theirs = {"scratch": published["scratch"], "from C": published["transfer_from_C"]}
+    rows, table, figures, commands = [], [], [], []
+    for seed in opts.seeds:
+        curves, marks = {}, {}
+        for key, job in _jobs(opts, seed).items():
+            commands.append(job.command(opts.out))
+            if key == "source":
+                continue
+            r = job_result(opts.out, job)
+            rows.append({"start": key, "seed": seed, "budget_episodes": b.episodes["D"],
+                         "episodes": (r or {}).get("episodes"), "converged_at_episode": (r or {}).get("converged_at_episode"),
+                         "score_rolling": (r or {}).get("score_rolling"), "wall_s": (r or {}).get("wall_s"),
+                         "paper_episodes": theirs[key]})
+            table.append([key, seed, converged_text(r), f"{(r or {}).get('wall_s', 0):,.0f} s" if r else None,
+                          f"{theirs[key]:,}"])
+            curves[f"{key} s{seed}"] = training_scores(opts.out, job)
+            marks[f"{key} s{seed}"] = (r or {}).get("converged_at_episode")
+        png = curves_png(d / f"curves_s{seed}.png", curves, b.window, b.aircraft,
+                         f"case D, D2MAV-A, seed {seed}: from case C's weights and from scratch", marks)
+        figures += [f"![seed {seed}]({png.name})", ""]
+    notes = ["- D2MAV-A on case D (each episode flies one of the sectors A, B, C). \"from C\": the network starts "
+             "from case C's final weights (init_from=, a fresh optimiser and counters), \"scratch\": from a "
+             "random initialisation; the same budget and convergence rule.", ""]
+    header = ["start", "seed", "converged at episode (ours)", "training time", "paper"]
+    return write_outputs(opts, NAME, TITLE, rows, [*notes, md_table(header, table), "", *figures], commands)
