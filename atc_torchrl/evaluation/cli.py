@@ -282,49 +282,72 @@ def _hydra_task(cfg: DictConfig):
         sys.exit(2)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from hydra import compose, initialize_config_module
+def compose_config(argv: list[str], config_name: str, module: str | None = None) -> DictConfig:
+    """The config of `argv` (Hydra overrides) on `config_name`: a YAML of `module`, or a ConfigStore node."""
+    from hydra import compose, initialize, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
+    GlobalHydra.instance().clear()
+    try:
+        with (initialize_config_module(module, version_base="1.3") if module
+              else initialize(config_path=None, version_base="1.3")):
+            return compose(config_name, overrides=argv)
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def run_command(argv: list[str], doc: str, schema, where: str, compose_fn, task, sweep=None) -> int:
+    """The frame of a key=value command: --help prints `doc` and the schema's fields (declared at `where`); logs
+    go to stderr; `compose_fn(argv)` composes (Hydra's errors as one line), `task(cfg, argv)` runs. Bad input
+    (ConfigError, WriteError) is one `error:` line and exit 2; `sweep(argv)` takes flags (-m, --cfg, ...)."""
     from atc_torchrl.cli import compose_error
     from atc_torchrl.utils.report import setup_logging
 
-    argv = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help", "help") for a in argv):
-        sys.stderr.write(__doc__ + "\nFields (EvalConfig in atc_torchrl/evaluation/cli.py):\n"
-                         + OmegaConf.to_yaml(OmegaConf.structured(EvalConfig)))
+        sys.stderr.write(doc + f"\nFields ({where}):\n" + OmegaConf.to_yaml(OmegaConf.structured(schema)))
         return 0
     setup_logging()
     for h in log.handlers:  # log to the stderr of now (an earlier setup_logging may have bound another one)
         if type(h) is logging.StreamHandler:
             h.stream = sys.stderr  # not setStream: it flushes the old stream, which may be closed
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    if any(a.startswith("-") for a in argv):  # -m sweeps, --cfg, ...: Hydra runs the jobs
-        import hydra
-
-        sys.argv = [sys.argv[0], *argv]
-        hydra.main(config_path="pkg://" + CONFIG_MODULE, config_name="eval", version_base="1.3")(_hydra_task)()
+    if sweep is not None and any(a.startswith("-") for a in argv):
+        sweep(argv)
         return 0
-    t0 = time.perf_counter()
-    GlobalHydra.instance().clear()
     try:
-        with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
-            cfg = compose("eval", overrides=argv)
+        cfg = compose_fn(argv)
     except Exception as exc:  # Hydra's override and composition errors, as one line
         sys.stderr.write(f"error: {compose_error(exc)}\n")
         return 2
-    finally:
-        GlobalHydra.instance().clear()
     try:
-        run(cfg, argv)
+        task(cfg, argv)
     except (ConfigError, WriteError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130
-    log.info("evaluation done in %.1f s", time.perf_counter() - t0)
     return 0
+
+
+def _sweep(argv: list[str]):
+    """-m sweeps, --cfg, ...: Hydra runs the jobs."""
+    import hydra
+
+    sys.argv = [sys.argv[0], *argv]
+    hydra.main(config_path="pkg://" + CONFIG_MODULE, config_name="eval", version_base="1.3")(_hydra_task)()
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    t0 = time.perf_counter()
+
+    def task(cfg, overrides):
+        run(cfg, overrides)
+        log.info("evaluation done in %.1f s", time.perf_counter() - t0)
+
+    return run_command(argv, __doc__, EvalConfig, "EvalConfig in atc_torchrl/evaluation/cli.py",
+                       lambda a: compose_config(a, "eval", CONFIG_MODULE), task, sweep=_sweep)
 
 
 if __name__ == "__main__":
