@@ -45,6 +45,11 @@ class BlueSkyConfig:
     dt_s: float = 1.0  # BlueSky's integration step (s); 12 s decisions take step_s / dt_s of them. Its CD
     # checks every second. The authors ran 12 s (coarser: speed changes integrate with ~36 m error a step).
     workdir: Optional[str] = None  # settings and navdata cache; null: $ATC_BLUESKY_WORKDIR or ~/.cache/atc_torchrl
+    # BlueSky's own conflict resolution. none: off, the advisories alone fly the speeds. mvp_speed: its MVP
+    # resolves the conflicts its CD predicts by speed changes only (no heading or altitude), and hold sends
+    # no SPD, so between advisories BlueSky flies each aircraft's own speed with MVP's corrections (the
+    # reference the evaluation CLI's policy=mvp plays; atc_torchrl/sim/bluesky.py sets it up).
+    resolution: str = "none"
 
 
 @dataclass
@@ -99,6 +104,13 @@ class EnvConfig:
         bdt = self.bluesky.dt_s
         if not (isinstance(bdt, (int, float)) and 0 < bdt <= self.step_s and abs(self.step_s / bdt - round(self.step_s / bdt)) < 1e-9):
             raise ConfigError(f"env.bluesky.dt_s = {bdt!r}: must divide env.step_s ({self.step_s} s), e.g. 1 or 12")
+        from atc_torchrl.sim.bluesky import RESOLUTIONS
+
+        if self.bluesky.resolution not in RESOLUTIONS:
+            raise ConfigError(f"env.bluesky.resolution = {self.bluesky.resolution!r}: choose one of {RESOLUTIONS}")
+        if self.bluesky.resolution != "none" and self.simulator != "bluesky":
+            raise ConfigError(f"env.bluesky.resolution = {self.bluesky.resolution!r} is BlueSky's conflict resolution: "
+                              "it needs env.simulator=bluesky")
         if self.los_mode not in LOS_MODES:
             raise ConfigError(f"env.los_mode = {self.los_mode!r}: choose one of {LOS_MODES}")
         if self.on_los not in ON_LOS:

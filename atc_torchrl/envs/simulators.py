@@ -20,6 +20,7 @@ def _bluesky(cfg, sectors, dynamics, num_envs: int) -> Simulator:
     return BlueSkySim(
         sectors, dynamics, cfg.step_s, cfg.aircraft, performance=cfg.performance, sub_dt=cfg.bluesky.dt_s,
         cd_zone_nm=cfg.los_nm, workdir=cfg.bluesky.workdir, num_envs=num_envs, dynamics_overrides=cfg.dynamics,
+        resolution=cfg.bluesky.resolution,
     )
 
 

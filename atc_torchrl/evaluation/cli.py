@@ -4,6 +4,8 @@ grammar; the schema is `EvalConfig` below, the environment is the training schem
     python -m atc_torchrl.evaluate checkpoint=runs/<date>/<run>/checkpoints/best.pt   # greedy and sampled
     python -m atc_torchrl.evaluate checkpoint=PATH case=C aircraft=50 episodes=200 mode=sampled
     python -m atc_torchrl.evaluate policy=hold case=B            # the scripted floors need no checkpoint
+    python -m atc_torchrl.evaluate policy=rules case=C           # the rule-based scheduler (models/rules.py)
+    python -m atc_torchrl.evaluate policy=mvp simulator=bluesky case=A episodes=20   # BlueSky's MVP, speed only
     python -m atc_torchrl.evaluate checkpoint=PATH env.los_mode=instant_relevant env.compile=false
     python -m atc_torchrl.evaluate checkpoint=PATH simulator=bluesky episodes=20 export_scn=episode.scn
     python -m atc_torchrl.evaluate -m checkpoint=a.pt,b.pt case=A,B                  # a Hydra sweep
@@ -41,14 +43,14 @@ from atc_torchrl.evaluation.evaluate import MODES
 
 log = logging.getLogger("atc_torchrl")
 
-SCRIPTED = ("random", "hold")
+SCRIPTED = ("random", "hold", "rules", "mvp")  # mvp: always-hold under BlueSky's MVP (simulator=bluesky only)
 MODE_CHOICES = ("both", *MODES)
 
 
 @dataclass
 class EvalConfig:
     checkpoint: Optional[str] = None  # a .pt file written by train.py (its config gives network and env)
-    policy: Optional[str] = None  # random | hold: a scripted floor instead of a checkpoint (give one of the two)
+    policy: Optional[str] = None  # random | hold | rules | mvp: a scripted reference instead of a checkpoint
     case: Optional[str] = None  # A, B, C, D or a sector YAML path (default: the checkpoint's; A for scripted)
     aircraft: Optional[int] = None  # aircraft per episode (default: the checkpoint's)
     simulator: Optional[str] = None  # vector | bluesky (default: the checkpoint's); BlueSky's CD referees
@@ -73,7 +75,8 @@ class EvalConfig:
         if self.aircraft is not None and self.aircraft < 1:
             raise ConfigError(f"aircraft = {self.aircraft!r}: must be a positive integer")
         if (self.checkpoint is None) == (self.policy is None):
-            raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=random|hold (a scripted floor)")
+            raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=" + "|".join(SCRIPTED)
+                              + " (a scripted reference)")
         if self.policy is not None and self.policy not in SCRIPTED:
             raise ConfigError(f"policy = {self.policy!r}: choose one of {list(SCRIPTED)} (or give checkpoint=PATH)")
         if self.mode not in MODE_CHOICES:
@@ -124,7 +127,7 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
     from atc_torchrl.evaluation.evaluate import evaluate_policy, mode_policy
     from atc_torchrl.evaluation.rollout import ConstantPolicy
-    from atc_torchrl.models import RandomPolicy
+    from atc_torchrl.models import RandomPolicy, RulesPolicy
     from atc_torchrl.utils.report import emit_result
     from atc_torchrl.utils.seeding import derive_seed
 
@@ -145,8 +148,8 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
                 "trained_agent_steps": int(counters.get("agent_steps", 0))}
     else:
         seed = opts.seed if opts.seed is not None else 0
-        policy = RandomPolicy(seed=derive_seed(seed, "eval/actions")) if opts.policy == "random" else ConstantPolicy(1)
-        policies = {"scripted": policy}
+        policies = {"scripted": RandomPolicy(seed=derive_seed(seed, "eval/actions")) if opts.policy == "random"
+                    else RulesPolicy() if opts.policy == "rules" else ConstantPolicy(1)}  # hold, mvp: always hold
         env_cfg = asdict(EnvConfig())
         what = {"policy": opts.policy, "checkpoint": None, "model": None}
     torch.set_num_threads(opts.threads)
@@ -155,6 +158,11 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     for key in ("case", "aircraft", "simulator"):
         if getattr(opts, key) is not None:
             env_cfg[key] = getattr(opts, key)
+    if opts.policy == "mvp":  # BlueSky's MVP flies the speeds: the held aircraft get no SPD from us
+        if env_cfg["simulator"] != "bluesky":
+            raise ConfigError(f"policy=mvp is BlueSky's own conflict resolution (MVP, speed only): add "
+                              f"simulator=bluesky (simulator is {env_cfg['simulator']!r})")
+        env_cfg["bluesky"]["resolution"] = "mvp_speed"
     env = typed(EnvConfig, env_cfg)  # a bad combination fails here, before any work
     out = Path(opts.out) if opts.out else default_out(opts, env.case, env.aircraft)
     _make_dir(out)  # before playing: an hour of BlueSky episodes is never lost to an unwritable folder

@@ -23,6 +23,7 @@ import torch
 
 from atc_torchrl.airspace.geo import aeqd_forward
 from atc_torchrl.errors import ConfigError, SimulatorError
+from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import KT
 from atc_torchrl.sim.scenario_file import PERF_MODELS, Commands, setup_commands, slots_of
 
@@ -32,6 +33,12 @@ INSTALL_HINT = 'BlueSky is not installed: pip install -e ".[bluesky]" (bluesky-s
 # Dynamics constants that are commands, not performance: the rest (rates, envelope) is BlueSky's own model.
 COMMANDED = ("altitude_ft", "cas_init_kt", "cas_decel_target_kt", "cas_accel_target_kt")
 REFEREE_KEYS = ("bluesky_los_pairs", "bluesky_los_aircraft")
+RESOLUTIONS = ("none", "mvp_speed")  # env.bluesky.resolution (atc_torchrl/envs/config.py)
+# resolution = "mvp_speed": BlueSky's MVP on its CD's conflicts (the referee's zone, los_nm), speed only.
+# RFACH: MVP aims for 1.2 x the zone (BlueSky's default margin 1.01 leaves pairs grazing 3 nm within a 1 s
+# step); DTLOOK: BlueSky's default 5 min look-ahead, stated so that a scenario file replays it.
+MVP_RFACH, MVP_DTLOOK_S = 1.2, 300.0
+MVP_COMMANDS = ("RESO MVP", "RMETHV OFF", "RMETHH SPD", f"RFACH {MVP_RFACH:g}", f"DTLOOK {MVP_DTLOOK_S:g}")
 
 
 class BlueSkyError(SimulatorError):
@@ -88,6 +95,11 @@ class BlueSkySim:
     route, TAS, acceleration). BlueSky's own conflict detection, with a zone of the env's los_nm, referees
     the episode beside the project's count (stats "bluesky_los_pairs" / "bluesky_los_aircraft").
     The Python loops over aircraft here are BlueSky's interface (one stack command per aircraft), not ours.
+
+    resolution="mvp_speed" turns BlueSky's MVP conflict resolution on (speed changes only, MVP_COMMANDS)
+    and sends no SPD for hold, so a held aircraft flies its last commanded speed with MVP's corrections
+    (re-commanding the current CAS would freeze whatever MVP had set); BlueSky's own speed reference,
+    always-hold with it, is the evaluation CLI's policy=mvp.
     """
 
     name, batched, compilable, restorable, stat_keys = "bluesky", False, False, False, REFEREE_KEYS
@@ -95,7 +107,7 @@ class BlueSkySim:
 
     def __init__(self, sectors=None, dynamics=None, step_s: float = 12.0, aircraft: int = 1, *,
                  performance: str = "legacy", sub_dt: float = 1.0, cd_zone_nm: float = 3.0, workdir=None,
-                 num_envs: int = 1, dynamics_overrides=()):
+                 num_envs: int = 1, dynamics_overrides=(), resolution: str = "none"):
         if num_envs != 1:
             raise ConfigError(
                 f"num_envs = {num_envs}: env.simulator = 'bluesky' flies one episode per process (BlueSky is one "
@@ -107,10 +119,13 @@ class BlueSkySim:
                 f"env.dynamics overrides {performance_fields}: with env.simulator = 'bluesky' rates and envelope "
                 f"come from BlueSky's {performance} model; only {list(COMMANDED)} can be set"
             )
+        if resolution not in RESOLUTIONS:
+            raise ConfigError(f"env.bluesky.resolution = {resolution!r}: choose one of {RESOLUTIONS}")
         if performance not in PERF_MODELS:
             raise ConfigError(f"env.performance = {performance!r}: BlueSky offers {sorted(PERF_MODELS)}")
         self.bs = _bluesky(workdir)
         self.performance, self.sub_dt, self.cd_zone_nm = performance, float(sub_dt), float(cd_zone_nm)
+        self.resolution = resolution
         self.sectors, self.step_s = sectors, float(step_s)
         self.commands = Commands(sectors, dynamics, aircraft) if sectors is not None else None
         self.log: list[tuple[float, str]] = []  # (episode time s, command): the episode as a scenario
@@ -128,9 +143,11 @@ class BlueSkySim:
     def advance(self, state, action, active):
         slots = slots_of(active)
         ids = [self.commands.acids[k] for k in slots]
-        if ids:
-            cas_now = self.read(ids)["cas"].tolist()
-            self.run(self.commands.advise(slots, action[0, slots].tolist(), cas_now))
+        # mvp_speed: a held aircraft gets no SPD, which would override the speed MVP gave it
+        advised = slots if self.resolution == "none" else slots_of(active & (action != HOLD))
+        if advised:
+            cas_now = self.read([self.commands.acids[k] for k in advised])["cas"].tolist()
+            self.run(self.commands.advise(advised, action[0, advised].tolist(), cas_now))
         self.fly(self.step_s)
         s, v, pos = state["s"], state["v"], state["pos"]
         s1, v1, acc1, p1 = s.clone(), v.clone(), torch.zeros_like(v), pos.clone()
@@ -190,7 +207,8 @@ class BlueSkySim:
         if bs.traf.ntraf:
             raise BlueSkyError(f"{bs.traf.ntraf} aircraft survived the episode reset")
         self.log, self.referee_pairs, self.t = [], set(), 0.0
-        self.run(setup_commands(self.performance, self.sub_dt, self.cd_zone_nm))
+        setup = setup_commands(self.performance, self.sub_dt, self.cd_zone_nm)  # resolution off
+        self.run(setup + list(MVP_COMMANDS) if self.resolution == "mvp_speed" else setup)
 
     def _check_owner(self):
         if _STATE["owner"] is not self:
