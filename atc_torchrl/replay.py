@@ -140,7 +140,8 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
              env_cfg.aircraft, seed, env_seed)
     ep = record(env, policy)
     ev = events(ep, opts.near_nm)
-    title = f"{label}, case {case}, {env_cfg.aircraft} aircraft, seed {seed}"
+    where = case if ep.sector.name == case else f"{case} (sector {ep.sector.name})"  # case D draws one
+    title = f"{label}, case {where}, {env_cfg.aircraft} aircraft, seed {seed}"
     paths = {"png": out / f"{name}.png", "json": out / f"{name}.json"}
     if opts.gif:
         paths["gif"] = out / f"{name}.gif"

@@ -91,8 +91,8 @@ def test_the_frame_of_a_loss_of_separation_draws_both_aircraft_in_red(hold_episo
     assert f in gif_frames(ep, every=1000)  # never skipped, whatever the stride
     art = FrameArtist(ep, "test", near_nm=5.0, width_in=3.0)
     art.draw(f)
-    lost = np.nonzero(ep.los_new[f])[0]
-    assert {i, j} <= set(lost.tolist())
+    lost = np.nonzero(ep.los_new[f])[0]  # on_los=remove: the aircraft of this step's pairs are those flagged now
+    assert {i, j} <= set(lost.tolist()) == {s for g, a, b in ep.los_pairs if g == f for s in (a, b)}
     np.testing.assert_allclose(np.sort(_red_points(art), 0), np.sort(ep.position[f, lost], 0), atol=1e-4)
     art.draw(f - 1)  # the step before: both still flying, nothing red
     assert len(_red_points(art)) == 0 and ep.active[f - 1, [i, j]].all()

@@ -42,6 +42,7 @@ class Episode:
     stats: dict  # the env's statistics of the episode (score, los_aircraft, los_pairs, ...)
     step_s: float
     los_nm: float
+    removed_on_los: bool  # env.on_los == "remove": an aircraft in LOS leaves the sector
     env_seed: int
 
     @property
@@ -93,7 +94,7 @@ def record(env, policy) -> Episode:
         los_pairs=[tuple(int(v) for v in p) for p in pairs_new.nonzero().tolist()],
         closest=closest.numpy(), score=f["score"].numpy(), los_aircraft=f["los"].sum(-1).numpy(),
         stats={k: int(v) for k, v in td["stats"].items()}, step_s=float(env.cfg.step_s),
-        los_nm=float(env.cfg.los_nm), env_seed=int(env.seed_value),
+        los_nm=float(env.cfg.los_nm), removed_on_los=env.cfg.on_los == "remove", env_seed=int(env.seed_value),
     )
 
 

@@ -19,7 +19,6 @@ import matplotlib
 matplotlib.use("Agg")  # no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.animation import PillowWriter  # noqa: E402
 from matplotlib.collections import EllipseCollection, LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from PIL import Image  # noqa: E402
@@ -64,7 +63,7 @@ def _pairs_under(xy: np.ndarray, limit: float) -> list[tuple[int, int]]:
 class FrameArtist:
     """One axes drawn frame after frame: static routes and legend, the traffic redrawn per frame."""
 
-    def __init__(self, ep: Episode, title: str, near_nm: float, width_in: float = 6.4):
+    def __init__(self, ep: Episode, title: str, near_nm: float, width_in: float = 6.4, dpi: int = 100):
         self.ep, self.title, self.near_nm = ep, title, near_nm
         lo, hi = _bounds(ep)
         # fixed margins in inches around an equal-aspect map, so any sector fills the frame
@@ -72,7 +71,7 @@ class FrameArtist:
         ax_w = width_in - left - right
         ax_h = ax_w * (hi[1] - lo[1]) / (hi[0] - lo[0])
         height = ax_h + top + bottom
-        self.fig = plt.figure(figsize=(width_in, height))
+        self.fig = plt.figure(figsize=(width_in, height), dpi=dpi)
         self.ax = self.fig.add_axes((left / width_in, bottom / height, ax_w / width_in, ax_h / height))
         _draw_routes(self.ax, ep)
         self.arrow_nm = 0.035 * float(max(hi - lo))
@@ -87,7 +86,7 @@ class FrameArtist:
         xy, hd = ep.position[f, on], ep.heading[f, on]
         colors = ADVICE_COLORS[ep.action[f, on]]  # NO_ACTION = -1: the last row, black
         near = [(on[i], on[j]) for i, j in _pairs_under(xy, self.near_nm)]
-        lost = np.nonzero(ep.los_new[f])[0]
+        lost = np.array(sorted({s for g, i, j in ep.los_pairs if g == f for s in (i, j)}), dtype=int)  # this step's
         edge = np.full(len(on), "0.55", dtype=object)
         edge[np.isin(on, [s for p in near for s in p])] = NEAR_COLOR
         for i, j in near:
@@ -99,6 +98,9 @@ class FrameArtist:
         dyn.append(ax.quiver(xy[:, 0], xy[:, 1], hd[:, 0], hd[:, 1], color=colors, angles="xy", scale_units="xy",
                              scale=1 / self.arrow_nm, width=0.004, headwidth=3, zorder=4))
         dyn.append(ax.scatter(xy[:, 0], xy[:, 1], s=14, c=colors, zorder=5))
+        for k, p in zip(on, xy):  # slot numbers, as in the events JSON
+            dyn.append(ax.annotate(str(k), p, xytext=(-4, 4), textcoords="offset points", fontsize=6, color="0.3",
+                                   ha="right", zorder=5))
         earlier = [s for g, i, j in ep.los_pairs if g < f for s in ((g, i), (g, j))]
         if earlier:
             dyn.append(ax.scatter(*np.array([ep.position[g, s] for g, s in earlier]).T, marker="x", s=18,
@@ -119,8 +121,8 @@ def legend_handles(ep: Episode, near_nm: float) -> list:
             Line2D([], [], marker="o", ls="none", ms=9, mfc="none", mec="0.55",
                    label=f"radius {ep.los_nm / 2:g} nm (los_nm/2): circles touch at {ep.los_nm:g} nm"),
             Line2D([], [], color=NEAR_COLOR, ls="--", label=f"pair < {near_nm:g} nm apart"),
-            Line2D([], [], color=LOS_COLOR, marker="X", ls="-", label=f"LOS (< {ep.los_nm:g} nm) in this step: "
-                   "both removed")]
+            Line2D([], [], color=LOS_COLOR, marker="X", ls="-", label=f"LOS (< {ep.los_nm:g} nm) in this step"
+                   + (": both removed" if ep.removed_on_los else ""))]
 
 
 def gif_frames(ep: Episode, every: int) -> list[int]:
@@ -128,26 +130,35 @@ def gif_frames(ep: Episode, every: int) -> list[int]:
     return sorted({*range(0, ep.steps + 1, every), *(f for f, _, _ in ep.los_pairs), ep.steps})
 
 
-class _PaletteWriter(PillowWriter):
-    """PillowWriter keeping each frame as a 64-colour palette image (a third of the memory of RGB); octree
-    quantisation keeps the few saturated advisory colours (median cut merges them into greys)."""
+LOS_PAUSE = 4  # a LOS frame stays this many frame times
 
-    def grab_frame(self, **savefig_kwargs):
-        super().grab_frame(**savefig_kwargs)
-        self._frames[-1] = self._frames[-1].convert("RGB").quantize(64, method=Image.Quantize.FASTOCTREE)
+
+def _blit_frames(art: FrameArtist, frames: list[int], progress: bool):
+    """Each frame as a 64-colour palette image: the static figure is rendered once, then per frame only the
+    traffic and the title are drawn over it (a whole savefig per frame is ~4x slower). Octree quantisation
+    keeps the few saturated advisory colours (median cut merges them into greys)."""
+    canvas, ax = art.fig.canvas, art.ax
+    canvas.draw()
+    background = canvas.copy_from_bbox(art.fig.bbox)
+    for f in tqdm(frames, desc="gif frames", disable=not progress, leave=False, mininterval=1.0):
+        art.draw(f)
+        canvas.restore_region(background)
+        for a in [*art.dynamic, ax.title]:
+            ax.draw_artist(a)
+        rgb = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+        yield rgb.convert("RGB").quantize(64, method=Image.Quantize.FASTOCTREE)
 
 
 def write_gif(ep: Episode, path, title: str, near_nm: float = 5.0, every: int = 1, dpi: int = 100,
               fps: int = 8, progress: bool = True) -> int:
     """The animation, a frame per `every` decision instants (see gif_frames) -> the number of frames."""
     frames = gif_frames(ep, every)
-    art = FrameArtist(ep, title, near_nm)
-    writer = _PaletteWriter(fps=fps)
-    with writer.saving(art.fig, str(path), dpi):
-        for f in tqdm(frames, desc="gif frames", disable=not progress, leave=False, mininterval=1.0):
-            art.draw(f)
-            writer.grab_frame()
+    art = FrameArtist(ep, title, near_nm, dpi=dpi)
+    images = list(_blit_frames(art, frames, progress))
     plt.close(art.fig)
+    los = {g for g, _, _ in ep.los_pairs}
+    durations = [round(1000 / fps) * (LOS_PAUSE if f in los else 1) for f in frames]
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0)
     return len(frames)
 
 
@@ -239,7 +250,10 @@ def write_summary(ep: Episode, path, title: str, ev: dict, dpi: int = 100) -> Pa
     if wide:
         upper, lower = top.subfigures(2, 1, height_ratios=[12 * aspect, 2.6])
         _map_panel(upper.subplots(), ep, ev)
-        _series_panels(lower.subplots(1, 3), ep, ev)
+        series = lower.subplots(1, 3)
+        _series_panels(series, ep, ev)
+        for a in series[:2]:
+            a.set_xlabel("time (min)")
     else:
         gs = top.add_gridspec(3, 2, width_ratios=[1.15, 1], hspace=0.55)
         _map_panel(top.add_subplot(gs[:, 0]), ep, ev)
@@ -257,7 +271,7 @@ def write_summary(ep: Episode, path, title: str, ev: dict, dpi: int = 100) -> Pa
     s = ep.stats
     fig.suptitle(f"{title}\nscore {s['score']}/{s['aircraft']}, {s['los_aircraft']} aircraft in {s['los_pairs']} LOS "
                  f"pairs, {len(ev['near'])} near encounters, {s['speed_changes']} speed changes, {ep.steps} steps "
-                 f"({_clock(ep.steps * ep.step_s)})", fontsize=11)
+                 f"({_clock(ep.steps * ep.step_s)})", fontsize=11, y=1.0 + 0.35 / fig.get_figheight())
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
