@@ -2,7 +2,7 @@
 
     python -m atc_torchrl.replay checkpoint=policies/d2mav_a_case_B_seed1.pt case=B out=replay/ seed=0
     python -m atc_torchrl.replay checkpoint=PATH aircraft=60 mode=sampled every=2 dpi=80
-    python -m atc_torchrl.replay policy=hold case=A aircraft=6          # the scripted policies: hold, random
+    python -m atc_torchrl.replay policy=hold case=A aircraft=6          # scripted policies: hold, random, rules
     python -m atc_torchrl.replay policy=random case=/path/to/sector.yaml env.arrival_min_s=120
 
 The episode is the first one of the env seed derive_seed(seed, "replay") (sampled actions and the random
@@ -36,13 +36,13 @@ from atc_torchrl.evaluation.cli import _make_dir, _set_path, compose_config, env
 from atc_torchrl.evaluation.evaluate import MODES
 
 log = logging.getLogger("atc_torchrl")
-SCRIPTED = {"hold": "always hold", "random": "random advisories"}  # policy=NAME: its label in the figures
+SCRIPTED = {"hold": "always hold", "random": "random advisories", "rules": "rules (models/rules.py)"}  # -> label
 
 
 @dataclass
 class ReplayConfig:
     checkpoint: Optional[str] = None  # a .pt file written by train.py (its config gives network and env)
-    policy: Optional[str] = None  # random | hold: a scripted policy instead of a checkpoint (give one of the two)
+    policy: Optional[str] = None  # hold | random | rules: a scripted policy instead of a checkpoint (one of the two)
     case: Optional[str] = None  # A, B, C, D or a sector YAML path (default: the checkpoint's; A for scripted)
     aircraft: Optional[int] = None  # aircraft in the episode (default: the checkpoint's)
     simulator: Optional[str] = None  # vector | bluesky (default: the checkpoint's)
@@ -70,7 +70,8 @@ class ReplayConfig:
         if not self.near_nm > 0:
             raise ConfigError(f"near_nm = {self.near_nm!r}: must be a positive distance in nm (e.g. 5)")
         if (self.checkpoint is None) == (self.policy is None):
-            raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=random|hold (a scripted one)")
+            raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=" + "|".join(SCRIPTED)
+                              + " (a scripted one)")
         if self.policy is not None and self.policy not in SCRIPTED:
             raise ConfigError(f"policy = {self.policy!r}: choose one of {list(SCRIPTED)} (or give checkpoint=PATH)")
         if self.policy is not None and self.mode is not None:
@@ -89,7 +90,7 @@ def policy_and_env(opts: ReplayConfig, cfg: DictConfig, overrides: list[str]):
     from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
     from atc_torchrl.evaluation.evaluate import mode_policy
     from atc_torchrl.evaluation.rollout import ConstantPolicy
-    from atc_torchrl.models import RandomPolicy
+    from atc_torchrl.models import RandomPolicy, RulesPolicy
     from atc_torchrl.utils.seeding import derive_seed
 
     if opts.checkpoint is not None:
@@ -102,7 +103,7 @@ def policy_and_env(opts: ReplayConfig, cfg: DictConfig, overrides: list[str]):
     else:
         seed = opts.seed if opts.seed is not None else 0
         policy = (RandomPolicy(seed=derive_seed(seed, "replay/actions")) if opts.policy == "random"
-                  else ConstantPolicy(1))
+                  else RulesPolicy() if opts.policy == "rules" else ConstantPolicy(1))
         env_cfg = asdict(EnvConfig())
         label = SCRIPTED[opts.policy]
     for path, value in env_overrides(overrides, cfg).items():
