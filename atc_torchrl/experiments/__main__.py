@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -91,6 +92,7 @@ def main(argv=None) -> int:
         p.error(f"unexpected argument {args.paths[0]!r} after {args.name}")
     setup_logging()
     logging.getLogger("torchrl").setLevel(logging.WARNING)
+    signal.signal(signal.SIGTERM, _terminated)  # as Ctrl-C: running training saves last.pt (train() does it here)
     try:
         if args.name == "ship":
             from atc_torchrl.experiments.ship import ship
@@ -108,9 +110,16 @@ def main(argv=None) -> int:
     except (ConfigError, WriteError) as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2
-    except (Interrupted, KeyboardInterrupt):
-        sys.stderr.write("interrupted: training saved checkpoints/last.pt; rerun the same command to resume\n")
-        return 130
+    except (Interrupted, KeyboardInterrupt) as exc:
+        sys.stderr.write("interrupted: running training saved checkpoints/last.pt; rerun the same command to "
+                         "resume\n")
+        return 128 + getattr(exc, "signum", signal.SIGINT)
+
+
+def _terminated(signum, frame):
+    from atc_torchrl.errors import Interrupted
+
+    raise Interrupted(signum, "terminated")
 
 
 if __name__ == "__main__":

@@ -58,7 +58,7 @@ def report(opts: Options):
                         for a in ACTIONS:
                             fractions[PAPER_NAME[variant]][a].append(frac[a])
     png = bars_png(d / "actions.png", groups, changes, "speed changes per aircraft",
-                   "speed changes per aircraft (case, seed)", stacked=fractions)
+                   "speed changes per aircraft (case, seed)", stacked=fractions, stacked_title="sampled actions")
     header = ["case", "seed", "variant", "psi", "mode", "decelerate %", "hold %", "accelerate %",
               "speed changes / aircraft", "score"]
     notes = ["- Fractions of the active aircraft's actions over the evaluation episodes; a speed change is an "

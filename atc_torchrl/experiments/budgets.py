@@ -25,7 +25,7 @@ class Budget:
     episodes: dict  # case -> training episodes of every variant (train.episodes; convergence.stop=true)
     eval_episodes: int  # fresh episodes per evaluation, in each mode
     scaling_aircraft: tuple  # aircraft counts of the scaling study
-    aircraft: int  # aircraft per episode in training and the scripted floors
+    aircraft: int  # env.aircraft: aircraft per episode in training and the scripted floors
     window: int  # convergence.window: the rolling window of the rule and of the curves
     train: tuple = ()  # extra training overrides (Hydra syntax, conf/)
     eval: tuple = ()  # extra evaluation arguments (python -m atc_torchrl.evaluate syntax)
@@ -51,14 +51,14 @@ BUDGETS = {
     ),
     "tiny": Budget(
         name="tiny",
-        episodes={"A": 6, "B": 6, "C": 6, "D": 6},
+        episodes={"A": 4, "B": 4, "C": 4, "D": 4},
         eval_episodes=4,
         scaling_aircraft=(4, 8),
         aircraft=6,
-        window=5,
+        window=3,
         # short batches of 2 episode streams, eager env (no compile), no selection episodes for best.pt
-        train=("env.aircraft=6", "collector.steps=64", "collector.parallel_episodes=2", "env.compile=false",
-               "checkpoint.select_episodes=0", "convergence.window=5", "checkpoint.every=2"),
+        train=("collector.steps=64", "collector.parallel_episodes=2", "env.compile=false",
+               "checkpoint.select_episodes=0", "checkpoint.every=2"),
         eval=("env.compile=false",),
         # one sampled episode per case, BlueSky at the authors' 12 s step (4.5x faster than the 1 s default)
         referee_episodes=1,

@@ -55,13 +55,13 @@ def run_dir(out: Path, name: str) -> Path:
     return Path(out) / "runs" / name
 
 
-def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "", init_from: "Job | None" = None,
-                 episodes_case: str | None = None) -> Job:
+def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "", init_from: "Job | None" = None) -> Job:
     """The job of a variant on a case, trained as the paper trained it (baselines: psi = opts.psi_baselines)."""
     b = opts.budget
     psi = opts.psi(variant)
-    overrides = [f"+case={case}", f"model={variant}", f"seed={seed}", f"train.episodes={b.episodes[episodes_case or case]}",
-                 "convergence.stop=true", "train.eval_episodes=0", "threads=1", "logger.wandb.enabled=false", *b.train]
+    overrides = [f"+case={case}", f"model={variant}", f"seed={seed}", f"env.aircraft={b.aircraft}",
+                 f"train.episodes={b.episodes[case]}", "convergence.stop=true", f"convergence.window={b.window}",
+                 "train.eval_episodes=0", "threads=1", "logger.wandb.enabled=false", *b.train]
     if variant != "d2mav_a":
         overrides.append(f"env.reward.psi={psi:g}")
         if psi != 0:  # not the paper's setting: a folder of its own
@@ -110,7 +110,7 @@ def summary_line(result: dict) -> str:
     n = result["episodes"]
     conv = result.get("converged_at_episode")
     what = f"converged at episode {conv:,}" if conv else f"not converged within {n:,} episodes"
-    return f"{what}, rolling score {result['score_rolling']}, {result['wall_s']:.0f} s"
+    return f"{what}, rolling score {result['score_rolling']:.2f}, {result['wall_s']:.0f} s"
 
 
 def _train(job: Job, out: str) -> Outcome:

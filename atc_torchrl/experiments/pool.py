@@ -2,8 +2,11 @@
 
 Each task is one line when it starts (the task's own log) and one when it ends: done with its summary, or
 failed with the reason; a failure never stops the others. A task may wait for another (`after`): it starts
-once that one is done, and fails at once if that one failed. Ctrl-C (SIGINT reaches the workers too, whose
-training saves checkpoints/last.pt) ends the command after the running tasks have stopped.
+once that one is done, and fails at once if that one failed.
+
+Workers run in process groups of their own, so that each gets exactly one signal: Ctrl-C or SIGTERM to the
+command is passed on to every worker once (its training saves checkpoints/last.pt and stops), and the
+command ends when they have stopped; a second one stops them at once.
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 import multiprocessing as mp
+import os
+import signal
 from dataclasses import dataclass
 from typing import Callable
 
@@ -29,6 +34,7 @@ def _init_worker():
 
     from atc_torchrl.utils.report import setup_logging
 
+    os.setpgrp()  # a terminal's Ctrl-C reaches the command only, which passes it on once (_stop)
     torch.set_num_threads(1)  # two runs at once with one thread each use both cores
     setup_logging()
     logging.getLogger("torchrl").setLevel(logging.WARNING)
@@ -97,7 +103,23 @@ def execute(tasks: list, workers: int, call: Callable, after: Callable, ok: dict
                     except Exception as exc:  # noqa: BLE001 - a worker's exception or a dead worker
                         outcome = _failure(t.name, exc)
                     _report(outcome, ok)
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)  # running training saves last.pt on the signal
+        except BaseException as exc:
+            _stop(pool, getattr(exc, "signum", signal.SIGINT))
             raise
     return ok
+
+
+def _stop(pool: cf.ProcessPoolExecutor, signum: int):
+    """Pass the signal on to every worker (a training run saves last.pt and stops), wait for them; another
+    Ctrl-C meanwhile passes on a second signal, which stops them at once."""
+    while True:
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):  # CPython's live workers
+            try:
+                os.kill(proc.pid, signum)
+            except ProcessLookupError:
+                pass
+        try:
+            pool.shutdown(wait=True, cancel_futures=True)
+            return
+        except KeyboardInterrupt:
+            signum = signal.SIGINT

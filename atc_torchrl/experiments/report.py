@@ -127,7 +127,8 @@ def lines_png(path: Path, series: dict, xlabel: str, ylabel: str, title: str, yl
     return _save(fig, ax, path)
 
 
-def bars_png(path: Path, groups: list[str], bars: dict, ylabel: str, title: str, stacked: dict | None = None) -> Path:
+def bars_png(path: Path, groups: list[str], bars: dict, ylabel: str, title: str, stacked: dict | None = None,
+             stacked_title: str = "action fractions") -> Path:
     """Grouped bars: groups along x, bars: label -> one value per group. stacked: a second panel, label ->
     {segment: values per group}, drawn as stacked bars (e.g. action fractions)."""
     import numpy as np
@@ -153,8 +154,8 @@ def bars_png(path: Path, groups: list[str], bars: dict, ylabel: str, title: str,
                        label=segment if i == 0 else None, hatch="" if i == 0 else "//")
                 bottom = bottom + np.nan_to_num(v)
         ax.set_xticks(x + width * (len(stacked) - 1) / 2, groups)
-        ax.set(ylabel="fraction of actions", title=" | ".join(f"{k}{'' if i == 0 else ' (hatched)'}"
-                                                                for i, k in enumerate(stacked)))
+        names = " | ".join(f"{k}{'' if i == 0 else ' (hatched)'}" for i, k in enumerate(stacked))
+        ax.set(ylabel="fraction of actions", title=f"{stacked_title}: {names}")
         ax.set_ylim(0, 1)
         ax.legend(fontsize=8)
     return _save(fig, axes[0, 0], path)

@@ -1,0 +1,133 @@
+"""The experiments command end to end on the tiny budget: every experiment's CSV, Markdown (with the paper's
+figures) and PNG; a second invocation skips finished jobs and resumes an interrupted one from its last.pt;
+bad input is one line and exit 2; a shipped policy loads in the evaluation."""
+
+import csv
+import json
+import logging
+
+import pytest
+import torch
+
+from atc_torchrl.experiments.__main__ import main
+from atc_torchrl.experiments.evals import bluesky_installed
+from atc_torchrl.experiments.runner import EXPERIMENTS
+
+# One case and D2MAV-A in the performance table (actions adds D2MAV, transfer C and D): five training jobs
+ARGS = ["--budget", "tiny", "--jobs", "1", "--cases", "A", "--variants", "d2mav_a"]
+
+
+def rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiments")
+    assert main(["all", *ARGS, "--out", str(out)]) == 0
+    return out
+
+
+def test_all_writes_every_experiment_with_the_papers_figures(out):
+    for name in EXPERIMENTS:
+        d = out / name
+        assert (d / f"{name}.csv").is_file() and (d / f"{name}.md").is_file(), name
+        md = (d / f"{name}.md").read_text()
+        assert "python -m atc_torchrl.experiments " + name in md and "budget tiny" in md
+    for name, png in [("convergence", "curves_A.png"), ("scaling", "scaling.png"), ("actions", "actions.png"),
+                      ("transfer", "curves_s0.png")]:
+        assert (out / name / png).stat().st_size > 1000, png
+
+    perf = rows(out / "performance" / "performance.csv")
+    policies = {r["policy"] for r in perf}
+    assert {"D2MAV-A s0", "random", "hold"} <= policies and "mvp" not in policies
+    ours = [r for r in perf if r["policy"] == "D2MAV-A s0" and r["weights"] == "last.pt"]
+    assert {(r["convention"], r["mode"]) for r in ours} == {(c, m) for c in ("project", "paper")
+                                                           for m in ("greedy", "sampled")}
+    assert all(0 <= float(r["score_mean"]) <= 6 and r["paper_mean"] == "29.99" for r in ours)
+    md = (out / "performance" / "performance.md").read_text()
+    assert "29.99 ± 0.141 (30)" in md and "17.77 ± 2.86 (18)" in md  # D2MAV-A's and Random's on case A
+    assert "psi = 0 (the paper: none" in md
+
+    conv = rows(out / "convergence" / "convergence.csv")
+    assert [(r["variant"], r["case"], r["paper_episodes"]) for r in conv] == [("d2mav_a", "A", "3994")]
+    assert int(conv[0]["episodes"]) >= 4 and "3,994" in (out / "convergence" / "convergence.md").read_text()
+
+    scaling = rows(out / "scaling" / "scaling.csv")
+    assert {(r["aircraft"], r["mode"]) for r in scaling} == {(n, m) for n in ("4", "8") for m in ("greedy", "sampled")}
+    for r in scaling:
+        assert float(r["normalised_score"]) == pytest.approx(float(r["score_mean"]) / int(r["aircraft"]))
+
+    actions = rows(out / "actions" / "actions.csv")
+    assert {(r["variant"], r["psi"]) for r in actions} == {("d2mav_a", "0.001"), ("d2mav", "0.0")}
+    for r in actions:
+        assert sum(float(r[a]) for a in ("decelerate", "hold", "accelerate")) == pytest.approx(1, abs=1e-3)
+
+    transfer = rows(out / "transfer" / "transfer.csv")
+    assert {(r["start"], r["paper_episodes"]) for r in transfer} == {("scratch", "37172"), ("from C", "908")}
+    init = json.loads((out / "runs" / "d2mav_a_D_s0_fromC" / "result.json").read_text())
+    assert init["job"]["after"] == "d2mav_a_C_s0"
+    assert "initialised the network from" in (out / "runs" / "d2mav_a_D_s0_fromC" / "train.log").read_text()
+
+    referee = rows(out / "referee" / "referee.csv")
+    if bluesky_installed():
+        flown = {r["simulator"]: r for r in referee if r["policy"] == "D2MAV-A"}
+        assert set(flown) == {"bluesky", "vector"} and flown["bluesky"]["bluesky_cd_los_pairs_per_episode"] != ""
+    else:
+        assert "not installed" in (out / "referee" / "referee.md").read_text()
+
+
+def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, caplog):
+    runs = out / "runs"
+    kept = (runs / "d2mav_a_A_s0" / "result.json").stat().st_mtime_ns
+    interrupted = runs / "d2mav_A_s0"
+    before = json.loads((interrupted / "result.json").read_text())
+    (interrupted / "result.json").unlink()  # as if the run had stopped after its last checkpoint
+    log = logging.getLogger("atc_torchrl")  # it does not propagate (stderr only): listen to it directly
+    log.addHandler(caplog.handler)
+    try:
+        assert main(["actions", *ARGS, "--out", str(out)]) == 0
+    finally:
+        log.removeHandler(caplog.handler)
+    text = caplog.text
+    assert "job d2mav_a_A_s0: done" in text and "skipped" in text
+    assert f"job d2mav_A_s0: resumed from {interrupted / 'checkpoints' / 'last.pt'}" in text
+    assert (runs / "d2mav_a_A_s0" / "result.json").stat().st_mtime_ns == kept  # not trained again
+    after = json.loads((interrupted / "result.json").read_text())
+    # counters continue from last.pt: one more iteration (a restart would redo the same 'before' iterations)
+    assert after["iterations"] == before["iterations"] + 1 and after["episodes"] >= before["episodes"]
+    stamp = json.loads((out / "evals" / "d2mav_A_s0_last_project" / "args.json").read_text())
+    assert stamp["source_iterations"] == after["iterations"]  # its evaluation was played again on the new weights
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["nope"], "invalid choice: 'nope'"),
+    (["performance", "--cases", "A,E"], "'E' is not one of A, B, C"),
+    (["scaling", "--variants", "d2mav_x"], "'d2mav_x' is not one of"),
+    (["ship", "only_one_path"], "ship takes two paths"),
+])
+def test_bad_input_is_one_error_line_and_exit_2(argv, says, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and err[0].startswith("error:") and says in err[0]
+
+
+def test_ship_writes_a_weights_only_file_the_evaluation_loads(out, tmp_path, capsys):
+    from atc_torchrl.evaluation.cli import main as evaluate
+
+    dest = tmp_path / "policies" / "d2mav_a_case_A.pt"
+    assert main(["ship", str(out / "runs" / "d2mav_a_A_s0"), str(dest)]) == 0
+    row = capsys.readouterr().out.strip()
+    assert row.startswith("| `d2mav_a_case_A.pt` | d2mav_a | A | `python train.py +case=A model=d2mav_a")
+    payload = torch.load(dest, weights_only=True)
+    assert set(payload) == {"format", "config", "loss", "counters", "tracker"}
+    full = torch.load(out / "runs" / "d2mav_a_A_s0" / "checkpoints" / "last.pt", weights_only=True)
+    assert {"optim", "rng", "env"} <= set(full) and dest.stat().st_size < (out / "runs" / "d2mav_a_A_s0" /
+                                                                          "checkpoints" / "last.pt").stat().st_size
+    assert all(torch.equal(payload["loss"][k], v) for k, v in full["loss"].items())
+    assert evaluate([f"checkpoint={dest}", "episodes=2", "env.compile=false", f"out={tmp_path / 'eval'}",
+                     "progress=false"]) == 0
+    result = json.loads((tmp_path / "eval" / "result.json").read_text())
+    assert result["model"] == "d2mav_a" and result["greedy"]["episodes"] == 2
