@@ -1,0 +1,74 @@
+"""The fast advisory path (models.inference.Advisor) gives exactly LogitsPolicy's greedy actions on real
+observations: sectors of cases A and C filled to 30 and 100 aircraft, flown on by the Advisor's own advice."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from atc_torchrl import make_env
+from atc_torchrl.evaluation.rollout import LogitsPolicy
+from atc_torchrl.models import make_net
+from atc_torchrl.models.inference import Advisor, row_bucket, width_bucket
+
+KEYS = ("observation", "intruders", "intruder_mask", "mask")
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return make_net("d2mav_a").eval()  # the paper's widths: the shapes the compiled graph is built for
+
+
+@pytest.fixture(scope="module")
+def fast(net):
+    return Advisor(net)  # one for all tests: its graphs are shared by every observation of the same shape
+
+
+def observations(case, aircraft, advisor, held=8):
+    """The sector's observations while it fills up (dense arrivals), then `held` steps at full traffic."""
+    env = make_env(case, num_envs=1, aircraft=aircraft, seed=1, arrival_min_s=12.0, arrival_max_s=24.0,
+                   on_los="continue", compile=False)
+    td, ramp, full = env.reset(), [], []
+    while not bool(td["done"]) and len(full) < held:
+        (full if int(td["agents", "mask"].sum()) == aircraft else ramp).append(td.clone())
+        td = env.step(advisor.advise(td))["next"]
+    assert len(full) == held, "the sector never held every aircraft at once"
+    return ramp, full
+
+
+def actions(advisor, td):
+    return advisor(*(td["agents", k] for k in KEYS))
+
+
+@pytest.mark.parametrize("case", ["A", "C"])
+@pytest.mark.parametrize("aircraft", [30, 100])
+def test_equal_to_logits_policy(net, fast, case, aircraft):
+    policy, eager = LogitsPolicy(net, greedy=True), Advisor(net, compile=False)
+    ramp, full = observations(case, aircraft, eager)
+    for td in ramp[::3] + full:  # eager: every shape (rows 1..N, widths 1..K) of the ramp too
+        assert torch.equal(actions(eager, td), policy(td.clone())["agents", "action"])
+    for td in full:  # compiled: the full sector, a graph or two
+        ref = policy(td.clone())["agents", "action"]
+        assert int(td["agents", "mask"].sum()) == aircraft and torch.equal(actions(fast, td), ref)
+    assert 1 <= len(fast._graphs) <= 6  # (rows, width) buckets, not one graph per observation
+
+
+def test_empty_and_batched(net):
+    eager = Advisor(net, compile=False)
+    obs = TensorDict({k: torch.zeros(3, 4, *s, dtype=torch.bool if k.endswith("mask") else torch.float32)
+                      for k, s in zip(KEYS, [(5,), (6, 7), (6,), ()])}, batch_size=[3, 4])
+    assert torch.equal(eager(*(obs[k] for k in KEYS)), torch.zeros(3, 4, dtype=torch.long))  # no aircraft: all 0
+    g = torch.Generator().manual_seed(0)
+    obs["mask"] = torch.rand(3, 4, generator=g) > 0.3
+    obs["observation"] = torch.rand(3, 4, 5, generator=g)
+    obs["intruder_mask"][..., :2] = torch.rand(3, 4, 2, generator=g) > 0.5  # real intruders packed first
+    obs["intruders"] = torch.rand(3, 4, 6, 7, generator=g) * obs["intruder_mask"].unsqueeze(-1)
+    td = TensorDict({"agents": obs}, batch_size=[3])
+    ref = LogitsPolicy(net, greedy=True)(td.clone())["agents", "action"]
+    assert torch.equal(eager(*(obs[k] for k in KEYS)), ref)
+
+
+def test_buckets():
+    assert [width_bucket(w, 20) for w in (0, 1, 2, 3, 5, 9, 17, 20)] == [1, 1, 2, 4, 8, 16, 20, 20]
+    assert [row_bucket(n) for n in (1, 8, 9, 30, 64, 65, 100, 1500)] == [8, 8, 16, 32, 64, 72, 104, 1536]
+    assert all(0 <= row_bucket(n) - n < max(8, n / 8) for n in range(1, 3000))  # padding <= 12.5 % (or 7 rows)
