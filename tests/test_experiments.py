@@ -131,3 +131,30 @@ def test_ship_writes_a_weights_only_file_the_evaluation_loads(out, tmp_path, cap
                      "progress=false"]) == 0
     result = json.loads((tmp_path / "eval" / "result.json").read_text())
     assert result["model"] == "d2mav_a" and result["greedy"]["episodes"] == 2
+
+
+def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):
+    from dataclasses import replace
+
+    from atc_torchrl.experiments.budgets import BUDGETS, Options
+    from atc_torchrl.experiments.jobs import job_state, run_dir, training_job
+    from atc_torchrl.experiments.report import write_json
+
+    tiny = BUDGETS["tiny"]
+    opts = Options(tiny, tmp_path)
+    more = Options(replace(tiny, episodes={**tiny.episodes, "A": 8}), tmp_path)
+    job = training_job(opts, "d2mav", "A", 0)
+    d = run_dir(tmp_path, job.name)
+    assert job_state(tmp_path, job) == "new"
+    (d / "checkpoints").mkdir(parents=True)
+    (d / "checkpoints" / "last.pt").write_bytes(b"")
+    assert job_state(tmp_path, job) == "resumable"
+    write_json(d / "result.json", {"job": job.identity(), "episodes": 4, "converged_at_episode": None})
+    assert job_state(tmp_path, job) == "done"
+    assert job_state(tmp_path, training_job(more, "d2mav", "A", 0)) == "resumable"  # a raised budget extends it
+    psi = Options(tiny, tmp_path, psi_baselines=0.001)
+    assert training_job(psi, "d2mav", "A", 0).name == "d2mav_A_s0_psi0.001"  # other settings, another folder
+    stale = replace(job, overrides=(*job.overrides, "algo.lr=1e-4"))
+    assert job_state(tmp_path, stale) == "stale"
+    write_json(d / "result.json", {"job": job.identity(), "episodes": 4, "converged_at_episode": 3})
+    assert job_state(tmp_path, training_job(more, "d2mav", "A", 0)) == "done"  # converged: nothing to extend

@@ -2,8 +2,8 @@
 
 Every variant of a case gets the same training episode budget. The full budget is at least 3x what our
 D2MAV-A needs on this machine (case A: median 1,076 episodes over 3 seeds, so 4,000; B: median 2,212, so
-7,000; C: not measured yet, the paper needs 4x A's, so 20,000; D: the transfer study, 4,000, 4x the paper's
-908 from C's weights). A variant that has not converged by then is reported "not within N" with its final
+7,000; C: not measured yet: the paper's C/A ratio, 17x, on our A's median, so 20,000; D: the transfer study,
+4,000, 4x the paper's 908 from C's weights). A variant that has not converged by then is reported "not within N" with its final
 rolling score, as the paper reports 100k. The tiny budget exercises every experiment end to end in seconds
 (tests/test_experiments.py): its numbers mean nothing.
 """

@@ -136,5 +136,9 @@ def run_evals(opts: Options, evals: list[Eval], ok: dict) -> dict[str, bool]:
             todo.append(ev)
     if todo:
         log.info("%d evaluations to run (%d current ones kept)", len(todo), len(unique) - len(todo))
-    return execute(todo, opts.jobs, lambda e: (_evaluate, (e, str(opts.out))), lambda e: e.source, ok)
+    # one with workers= spreads its episodes over processes of its own (BlueSky): those run one at a time
+    own = [e for e in todo if any(a.startswith("workers=") and a != "workers=1" for a in e.argv)]
+    call = lambda e: (_evaluate, (e, str(opts.out)))  # noqa: E731
+    execute([e for e in todo if e not in own], opts.jobs, call, lambda e: e.source, ok)
+    return execute(own, 1, call, lambda e: e.source, ok)
 

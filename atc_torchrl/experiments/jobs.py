@@ -84,12 +84,24 @@ def job_result(out: Path, job: Job) -> dict | None:
 
 
 def job_state(out: Path, job: Job) -> str:
-    """done | stale (done, with other settings) | resumable | new."""
+    """done | stale (done, with other settings) | resumable | new. A done job whose settings differ only in a
+    larger episode budget, and which has not converged, is resumable: a budget raised later extends it."""
     d = run_dir(out, job.name)
     result = load_result(d / "result.json")
-    if result is not None:
-        return "done" if result.get("job") == job.identity() else "stale"
-    return "resumable" if (d / "checkpoints" / "last.pt").is_file() else "new"
+    resumable = "resumable" if (d / "checkpoints" / "last.pt").is_file() else "new"
+    if result is None:
+        return resumable
+    if result.get("job") == job.identity():
+        return "done"
+    if _budget_free(result.get("job") or {}) != _budget_free(job.identity()):
+        return "stale"
+    want = next(int(o.split("=", 1)[1]) for o in job.overrides if o.startswith("train.episodes="))
+    done = result.get("converged_at_episode") or result["episodes"] >= want
+    return "done" if done else resumable
+
+
+def _budget_free(identity: dict) -> dict:
+    return {**identity, "overrides": [o for o in identity.get("overrides", []) if not o.startswith("train.episodes=")]}
 
 
 class Progress(Hook):

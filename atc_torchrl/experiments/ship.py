@@ -30,6 +30,14 @@ def _source(src: Path, weights: str) -> tuple[Path, Path | None]:
     return src, run
 
 
+def _experiment_eval(run: Path | None, weights: str) -> dict | None:
+    """The performance experiment's evaluation of these weights (<out>/evals/<job>_<weights>_project/)."""
+    if run is None or run.parent.name != "runs":
+        return None
+    path = run.parent.parent / "evals" / f"{run.name}_{weights}_project" / "result.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def ship(src: Path, dest: Path, weights: str = "last") -> str:
     """Write the weights-only file, check that the evaluation can load it -> the policies/README.md row."""
     from atc_torchrl.checkpoint import checkpoint_config, load_checkpoint, network_from_checkpoint, save_checkpoint
@@ -48,10 +56,11 @@ def ship(src: Path, dest: Path, weights: str = "last") -> str:
     conv = int(payload["tracker"]["converged_at"])
     job = result.get("job")
     how = ("`python train.py " + " ".join(job["overrides"]) + "`") if job else f"from {ck}"
-    evaluated = result.get("eval") or {}
+    evaluated = result.get("eval") or _experiment_eval(run, ck.stem) or {}
     scores = " / ".join(f"{evaluated[m]['score_mean']:.2f} +- {evaluated[m]['score_std']:.3f}"
-                        for m in ("sampled", "greedy") if m in evaluated) or \
-        f"evaluate: `python -m atc_torchrl.evaluate checkpoint={dest}`"
+                        for m in ("sampled", "greedy") if m in evaluated)
+    scores = (f"{scores} ({evaluated['sampled']['episodes']} fresh episodes)" if scores
+              else f"evaluate: `python -m atc_torchrl.evaluate checkpoint={dest}`")
     counters = payload["counters"]
     return (f"| `{dest.name}` | {cfg['model']['name']} | {cfg['env']['case']} | {how} | "
             f"{f'episode {conv:,}' if conv > 0 else 'not converged'} ({counters.get('wall_s', 0):,.0f} s, "
