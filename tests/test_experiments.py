@@ -158,3 +158,11 @@ def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):
     assert job_state(tmp_path, stale) == "stale"
     write_json(d / "result.json", {"job": job.identity(), "episodes": 4, "converged_at_episode": 3})
     assert job_state(tmp_path, training_job(more, "d2mav", "A", 0)) == "done"  # converged: nothing to extend
+
+
+def test_list_prints_each_experiment_its_budget_and_progress(out, capsys):
+    assert main(["list", *ARGS, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for name in EXPERIMENTS:
+        assert f"{name} " in text and str(out / name / f"{name}.md") in text
+    assert "budget tiny" in text and "3 jobs (3 done)" in text  # transfer: C, D from scratch, D from C

@@ -12,6 +12,12 @@ NAME = "convergence"
 TITLE = "Episodes to convergence and learning curves, ours beside the paper's"
 
 
+def budget_text(opts: Options) -> str:
+    b = opts.budget
+    return ("training episodes per variant: " + ", ".join(f"{c} {b.episodes[c]:,}" for c in opts.cases)
+            + f", stop at convergence ({b.window}-episode rule)")
+
+
 def jobs(opts: Options) -> list[Job]:
     return grid(opts)
 

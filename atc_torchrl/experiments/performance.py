@@ -20,6 +20,12 @@ CONVENTION_TEXT = {"project": "project LOS (continuous, every pair; intruders: p
                    "paper": "authors' LOS (nearest selected intruder at the instants; paper's rule alone)"}
 
 
+def budget_text(opts: Options) -> str:
+    b = opts.budget
+    return (f"{b.eval_episodes} fresh episodes per mode and LOS convention; training: "
+            + ", ".join(f"{c} {b.episodes[c]:,}" for c in opts.cases) + " episodes per variant")
+
+
 def jobs(opts: Options) -> list[Job]:
     return grid(opts)
 

@@ -49,6 +49,5 @@ def status(opts: Options) -> str:
         lines += [f"{name:<12} {m.TITLE}",
                   f"{'':<12} {len(jobs)} jobs ({counts or 'none'}); {current} / {len(evals)} evaluations current; "
                   f"report {'written: ' + str(md) if md.is_file() else 'not written yet'}"]
-        if hasattr(m, "budget_text"):
-            lines.append(f"{'':<12} {m.budget_text(opts)}")
+        lines.append(f"{'':<12} {m.budget_text(opts)}")
     return "\n".join(lines)
