@@ -169,7 +169,7 @@ def run_jobs(opts: Options, jobs: list[Job]) -> dict[str, bool]:
             log.info("job %s: done (%s), skipped", name, summary_line(job_result(opts.out, job)))
         elif state == "stale":
             ok[name] = False
-            log.info("job %s: failed: %s holds a run with other settings; delete that folder or give another "
+            log.info("%s: failed: %s holds a run with other settings; delete that folder or give another "
                      "--out", name, run_dir(opts.out, name))
         else:
             todo.append(job)
