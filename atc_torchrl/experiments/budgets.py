@@ -2,7 +2,7 @@
 
 Every variant of a case gets the same training episode budget. The full budget is at least 3x what our
 D2MAV-A needs on this machine (case A: median 1,076 episodes over 3 seeds, so 4,000; B: median 2,212, so
-7,000; C: not measured yet: the paper's C/A ratio, 17x, on our A's median, so 20,000; D: the transfer study,
+7,000; C: 1,198 in the one-hour seed-0 run, so 4,000; D: the transfer study,
 4,000, 4x the paper's 908 from C's weights). A variant that has not converged by then is reported "not within N" with its final
 rolling score, as the paper reports 100k. The tiny budget exercises every experiment end to end in seconds
 (tests/test_experiments.py): its numbers mean nothing.
@@ -43,7 +43,7 @@ class Budget:
 BUDGETS = {
     "full": Budget(
         name="full",
-        episodes={"A": 4000, "B": 7000, "C": 20000, "D": 4000},
+        episodes={"A": 4000, "B": 7000, "C": 4000, "D": 4000},
         eval_episodes=200,
         scaling_aircraft=(10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 150, 200),
         aircraft=30,
