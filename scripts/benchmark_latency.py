@@ -130,6 +130,7 @@ def main():
 
         net = network_from_checkpoint(load_checkpoint(a.checkpoint), a.checkpoint)[0]
     else:
+        torch.manual_seed(0)  # the same untrained weights every run (bf16's agreement depends on them)
         net = make_net("d2mav_a").eval()
     policy = LogitsPolicy(net, greedy=True)
     advisors = {"fast": Advisor(net)}

@@ -47,10 +47,11 @@ def test_equal_to_logits_policy(net, fast, case, aircraft):
     ramp, full = observations(case, aircraft, eager)
     for td in ramp[::3] + full:  # eager: every shape (rows 1..N, widths 1..K) of the ramp too
         assert torch.equal(actions(eager, td), policy(td.clone())["agents", "action"])
-    for td in full:  # compiled: the full sector, a graph or two
-        ref = policy(td.clone())["agents", "action"]
-        assert int(td["agents", "mask"].sum()) == aircraft and torch.equal(actions(fast, td), ref)
-    assert 1 <= len(fast._graphs) <= 6  # (rows, width) buckets, not one graph per observation
+    half = min(ramp, key=lambda td: abs(int(td["agents", "mask"].sum()) - aircraft // 2))
+    assert row_bucket(int(half["agents", "mask"].sum())) < aircraft  # the Advisor gathers its rows
+    for td in full + [half]:  # compiled: the full sector (all slots, no gather) and a half-full one (gathered rows)
+        assert torch.equal(actions(fast, td), policy(td.clone())["agents", "action"])
+    assert 1 <= len(fast._graphs) <= 8  # (rows, width) buckets, not one graph per observation
 
 
 def test_empty_and_batched(net):

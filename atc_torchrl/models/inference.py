@@ -10,13 +10,16 @@ one thread (scripts/benchmark_latency.py):
   inductor's weight freezing: the weights become constants prepacked for MKL, the biases and LeakyReLUs fuse
   into small C++ kernels, the attention's masking, softmax and two mat-vecs into one. (Graphs with a dynamic
   row count ran ~20 % slower in fp32: inductor then calls oneDNN's generic linear instead of MKL's packed one.)
-- the active-slot gather and the argmax run inside that graph: one host sync (the width) a call, no
-  TensorDict, no logits or values written for empty slots.
+- the active-slot gather and the argmax run inside that graph; when the row bucket would reach the slot
+  count (a full sector) the graph runs every slot and zeroes the empty ones' actions instead, with no
+  gather or scatter. One host sync a call (active count and width), no TensorDict, no values.
 
 Padding columns carry exactly zero attention weight, so a wider bucket changes the logits only by float
-reduction order (~1e-7), not the argmax of real observations; padding rows rerun row 0 and are dropped.
+reduction order (~1e-7), not the argmax of real observations; padding rows compute slot 0 and are dropped.
 Each graph copies the weights when it compiles (first call of its bucket): build a new Advisor after
-changing the network's weights.
+changing the network's weights. Made for a live sector (few shapes, many calls); evaluation's LogitsPolicy
+does not use it: at 50 envs x 30 aircraft the active count swept 50 buckets, whose compiles took 462 s
+against 18-64 s for the whole 50-episode evaluation with LogitsPolicy (same actions).
 
 bf16=True runs the network under bf16 autocast (the output layer stays fp32): faster only where the CPU has
 AMX / AVX512-BF16, and its actions are not exactly fp32's (benchmark_latency.py --bf16 reports the agreement).
@@ -65,39 +68,45 @@ class Advisor:
         self.compiled = compile
         self._graphs = {}  # (slots, K, rows, intruder columns) -> its compiled graph
 
-    def _greedy(self, observation, intruders, intruder_mask, idx, k: int):
-        """Rows `idx` of the flat [R, ...] observation, intruders cut to k columns -> argmax [len(idx)]."""
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            logits, _ = self.net(observation[idx], intruders[idx, :k], intruder_mask[idx, :k])
-        return logits.argmax(-1)
+    def _greedy(self, observation, intruders, intruder_mask, idx, k: int, active=None):
+        """Rows `idx` of the flat [R, ...] observation (idx None: all R, and 0 where not `active`), intruders cut
+        to k columns -> argmax [rows]."""
+        if idx is not None:
+            observation, intruders, intruder_mask = observation[idx], intruders[idx], intruder_mask[idx]
+        with torch.autocast(observation.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            logits, _ = self.net(observation, intruders[:, :k], intruder_mask[:, :k])
+        greedy = logits.argmax(-1)
+        return greedy if active is None else torch.where(active, greedy, 0)
 
     @torch.no_grad()
     def __call__(self, observation, intruders, intruder_mask, mask) -> torch.Tensor:
-        lead, k = mask.shape, intruders.shape[-2]
-        idx = mask.reshape(-1).nonzero().squeeze(-1)
-        n = idx.numel()
-        actions = torch.zeros(mask.numel(), dtype=torch.long, device=mask.device)
-        if n == 0:
-            return actions.view(lead)
+        lead, k, slots = mask.shape, intruders.shape[-2], mask.numel()
+        flat = mask.reshape(-1)
         imask = intruder_mask.reshape(-1, k)
-        # last column holding a real intruder in any row (the env packs them first): one host sync
-        width = int((imask.any(0) * torch.arange(1, k + 1, device=imask.device)).max()) if k else 0
-        inputs = (observation.reshape(-1, observation.shape[-1]), intruders.reshape(-1, k, intruders.shape[-1]), imask)
+        # active rows, and the last column holding a real intruder in any row (the env packs them first): one sync
+        cols = (imask.any(0) * torch.arange(1, k + 1, device=imask.device)).max() if k else flat.new_zeros(())
+        n, width = torch.stack([flat.sum(), cols.to(torch.long)]).tolist()
+        if n == 0:
+            return torch.zeros(lead, dtype=torch.long, device=mask.device)
+        inputs = (observation.reshape(slots, -1), intruders.reshape(slots, k, -1), imask)
+        rows, cols = row_bucket(n), width_bucket(width, k)
+        if rows >= slots:  # (nearly) every slot active: run them all, no gather or scatter
+            return self._graph((slots, k, slots, cols), *inputs, None, cols, flat).view(lead)
+        idx = flat.nonzero().squeeze(-1)
+        idx_padded = torch.nn.functional.pad(idx, (0, rows - n))  # padding rows compute slot 0, then are dropped
+        greedy = self._graph((slots, k, rows, cols), *inputs, idx_padded, cols)[:n]
+        return torch.zeros(slots, dtype=torch.long, device=mask.device).index_copy_(0, idx, greedy).view(lead)
+
+    def _graph(self, key, *args):
+        """The greedy forward through the compiled graph of this shape (eager with compile=False)."""
         if not self.compiled:
-            greedy = self._greedy(*inputs, idx, width_bucket(width, k))
-        else:
-            rows, cols = row_bucket(n), width_bucket(width, k)
-            idx_padded = torch.nn.functional.pad(idx, (0, rows - n))  # padding rows compute slot 0, then are dropped
-            key = mask.numel(), k, rows, cols
-            graph = self._graphs.get(key)
-            if graph is None:  # a new shape: compile it (weights frozen into the graph as prepacked constants)
-                graph = self._graphs[key] = _private_compile(self._greedy, dynamic=False)
-                with torch._inductor.config.patch(freezing=True):
-                    greedy = graph(*inputs, idx_padded, cols)
-            else:
-                greedy = graph(*inputs, idx_padded, cols)
-            greedy = greedy[:n]
-        return actions.index_copy_(0, idx, greedy).view(lead)
+            return self._greedy(*args)
+        graph = self._graphs.get(key)
+        if graph is not None:
+            return graph(*args)
+        graph = self._graphs[key] = _private_compile(self._greedy, dynamic=False)  # a new shape: compile it
+        with torch._inductor.config.patch(freezing=True):  # weights frozen into the graph as prepacked constants
+            return graph(*args)
 
     def advise(self, td):
         """TensorDict form: writes ("agents", "action") from td's ("agents", ...) observation keys."""
