@@ -73,9 +73,9 @@ def test_rules_valid_actions_and_empty_slots_hold():
 
 
 def test_rules_in_trail_follower_decelerates():
-    """Same route, 6 nm apart, the follower faster: it decelerates; the leader, nothing ahead, draws away."""
+    """Same route, 4 nm apart, the follower faster: it decelerates; the leader, nothing ahead, draws away."""
     td = features([(0, 400.0), (0, 420.0)],
-                  [[(0, 420.0, -6.0, 0.0)], [(0, 400.0, 6.0, 0.0)]])  # slot 0 leads (the gap is signed)
+                  [[(0, 420.0, -4.0, 0.0)], [(0, 400.0, 4.0, 0.0)]])  # slot 0 leads (the gap is signed)
     assert actions(td) == [ACCELERATE, DECELERATE]
     far = features([(0, 400.0), (0, 420.0)], [[(0, 420.0, -30.0, 0.0)], [(0, 400.0, 30.0, 0.0)]])
     assert actions(far) == [HOLD, HOLD]
@@ -83,11 +83,13 @@ def test_rules_in_trail_follower_decelerates():
 
 def test_rules_crossing_later_arrival_decelerates():
     """Two routes, both 20-21 nm from their intersection at 400 kt: the later decelerates, the earlier
-    accelerates; 30 nm apart in time (or both past the crossing) nobody acts."""
+    accelerates; 30 nm apart in time, or both past the crossing, or 100 nm out: nobody acts."""
     td = features([(0, 400.0), (1, 400.0)], [[(1, 400.0, 21.0, 20.0)], [(0, 400.0, 20.0, 21.0)]])
     assert actions(td) == [DECELERATE, ACCELERATE]
     apart = features([(0, 400.0), (1, 400.0)], [[(1, 400.0, 50.0, 20.0)], [(0, 400.0, 20.0, 50.0)]])
     assert actions(apart) == [HOLD, HOLD]
+    early = features([(0, 400.0), (1, 400.0)], [[(1, 400.0, 101.0, 100.0)], [(0, 400.0, 100.0, 101.0)]])
+    assert actions(early) == [HOLD, HOLD]
     passed = features([(0, 400.0), (1, 400.0)], [[(1, 400.0, -2.0, -1.0)], [(0, 400.0, -1.0, -2.0)]])
     assert actions(passed) == [HOLD, HOLD]
 

@@ -35,8 +35,9 @@ COMMANDED = ("altitude_ft", "cas_init_kt", "cas_decel_target_kt", "cas_accel_tar
 REFEREE_KEYS = ("bluesky_los_pairs", "bluesky_los_aircraft")
 RESOLUTIONS = ("none", "mvp_speed")  # env.bluesky.resolution (atc_torchrl/envs/config.py)
 # resolution = "mvp_speed": BlueSky's MVP on its CD's conflicts (the referee's zone, los_nm), speed only.
-# RFACH: MVP aims for 1.2 x the zone (BlueSky's default margin 1.01 leaves pairs grazing 3 nm within a 1 s
-# step); DTLOOK: BlueSky's default 5 min look-ahead, stated so that a scenario file replays it.
+# RFACH: MVP aims for 1.2 x the zone, a margin over BlueSky's default 1.01 so that resolved pairs do not
+# graze 3 nm between its 1 s checks; DTLOOK: BlueSky's default 5 min look-ahead, stated so that a scenario
+# file replays it.
 MVP_RFACH, MVP_DTLOOK_S = 1.2, 300.0
 MVP_COMMANDS = ("RESO MVP", "RMETHV OFF", "RMETHH SPD", f"RFACH {MVP_RFACH:g}", f"DTLOOK {MVP_DTLOOK_S:g}")
 
