@@ -18,6 +18,18 @@ hydra:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.case}_${model.name}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${env.case}_${model.name}  # .hydra/overrides.yaml inside lists the overrides
+    # <job num>_<swept key=value,...>, e.g. 0_case=A,algo.lr=1e-4 (optuna samples rounded to 3 significant
+    # digits); keys matching exclude_keys below, and those a sweep holds constant, are left out (docs/sweeps.md)
+    subdir: ${atc.job_name:${hydra.job.num},${hydra.overrides.task},${hydra.job.config.override_dirname.exclude_keys}}
   job:
     chdir: false
+    config:
+      override_dirname:  # also ${hydra.job.override_dirname}'s (which matches exclude_keys exactly, not as patterns)
+        kv_sep: "="
+        item_sep: ","
+        exclude_keys: [threads, env.compile, "logger.*", "checkpoint.*", "hydra.*"]  # fnmatch patterns: noise
+  callbacks:
+    swept_names:  # overrides a sweep holds constant join exclude_keys: the names show the swept values
+      _target_: atc_torchrl.sweeps.SweptNames
+    sweep_summary:  # summary.csv, summary.md, learning_curves.png in the sweep dir when a sweep ends
+      _target_: atc_torchrl.sweeps.SweepSummary
