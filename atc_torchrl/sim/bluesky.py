@@ -35,10 +35,10 @@ COMMANDED = ("altitude_ft", "cas_init_kt", "cas_decel_target_kt", "cas_accel_tar
 REFEREE_KEYS = ("bluesky_los_pairs", "bluesky_los_aircraft")
 RESOLUTIONS = ("none", "mvp_speed")  # env.bluesky.resolution (atc_torchrl/envs/config.py)
 # resolution = "mvp_speed": BlueSky's MVP on its CD's conflicts (the referee's zone, los_nm), speed only.
-# RFACH: MVP aims for 1.2 x the zone, a margin over BlueSky's default 1.01 so that resolved pairs do not
-# graze 3 nm between its 1 s checks; DTLOOK: BlueSky's default 5 min look-ahead, stated so that a scenario
-# file replays it.
-MVP_RFACH, MVP_DTLOOK_S = 1.2, 300.0
+# RFACH (MVP aims for this x the zone) and DTLOOK (look-ahead): BlueSky's defaults, stated so that a scenario
+# file replays them whatever the replaying BlueSky's settings. (RFACH 1.2 did no better: on case C's first
+# 10 evaluation episodes 1 LOS pair, in the project's continuous count, against none at 1.01.)
+MVP_RFACH, MVP_DTLOOK_S = 1.01, 300.0
 MVP_COMMANDS = ("RESO MVP", "RMETHV OFF", "RMETHH SPD", f"RFACH {MVP_RFACH:g}", f"DTLOOK {MVP_DTLOOK_S:g}")
 
 
