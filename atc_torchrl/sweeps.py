@@ -11,7 +11,6 @@ importing this module registers the resolvers below, so they exist wherever a jo
 from __future__ import annotations
 
 import hashlib
-import logging
 import sys
 from fnmatch import fnmatchcase
 from pathlib import Path
@@ -21,8 +20,6 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, read_write
 
 from atc_torchrl.sweep_summary import parse_override, safe_name, short_value
-
-log = logging.getLogger("atc_torchrl")
 
 NAME_MAX = 120  # characters of a job folder name (a file name may have 255 bytes)
 
@@ -91,7 +88,7 @@ class SweptNames(Callback):
         keys = list(od.exclude_keys) + [k for k in constant_keys(config) if k not in od.exclude_keys]
         if len(keys) == len(od.exclude_keys):
             return
-        quoted = ",".join("'" + k.replace("\\", "\\\\").replace("'", "\\'") + "'" for k in keys)
+        quoted = ",".join(f"'{k}'" for k in keys)  # quoted: a pattern's * and a group's / as they are
         with read_write(config.hydra):
             config.hydra.overrides.hydra.append(f"hydra.job.config.override_dirname.exclude_keys=[{quoted}]")
             od.exclude_keys = keys
@@ -101,8 +98,7 @@ class SweepSummary(Callback):
     """Writes the sweep's summary (summary.csv, summary.md, learning_curves.png) into its sweep dir when the
     sweep ends. A sweep stopped before its end has none: `python -m atc_torchrl.sweeps summarize DIR` builds it."""
 
-    def __init__(self, enabled: bool = True):
-        self.enabled = enabled
+    def __init__(self):
         self.sweep_dir: str | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
@@ -110,15 +106,13 @@ class SweepSummary(Callback):
         self.sweep_dir = str(config.hydra.sweep.dir)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        if not self.enabled:
-            return
         from atc_torchrl.errors import ConfigError
         from atc_torchrl.sweep_summary import summarize
+
         sweep_dir = self.sweep_dir or str(config.hydra.sweep.dir)
         try:
             paths = summarize(sweep_dir)
         except ConfigError as exc:
-            log.warning("no sweep summary: %s", exc)
             print(f"no sweep summary: {exc}", file=sys.stderr)
             return
         except Exception as exc:  # the jobs' own results stay; the summary can be rebuilt

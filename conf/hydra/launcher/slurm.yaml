@@ -12,9 +12,10 @@ cpus_per_task: ${atc.cpus:${threads},${collector.workers}}
 gpus_per_node: ${atc.gpus:${oc.select:device,cpu}}
 tasks_per_node: 1
 nodes: 1
-mem_gb: 16            # case C's 30 episodes side by side and its checkpoints fit well under this
-# Slurm's wall-clock limit. Keep train.minutes below it: at the limit Slurm sends SIGTERM, the run saves
-# checkpoints/last.pt and exits 143 (continue with resume=...), and the job has no result.json.
+mem_gb: 16            # a case-A run with 30 episodes side by side used 1.4 GB resident here; more for big sectors
+# Slurm's wall-clock limit per job. Keep train.minutes below it (e.g. train.minutes=220): signal_delay_s (120 s)
+# before the limit submitit stops the job, which then keeps only its last periodic checkpoints/last.pt
+# (continue it with resume=...) and has no result.json.
 timeout_min: 240
 max_num_timeout: 0    # no automatic requeue: a requeued job would start over, not resume
 array_parallelism: 64 # sweep jobs running at once
