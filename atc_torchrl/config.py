@@ -10,6 +10,7 @@ is one ConfigError naming the field, before any work starts.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass, field
 from typing import Any, Optional
 
@@ -108,7 +109,8 @@ class AlgoConfig:
 
 @dataclass
 class CollectorConfig:
-    """Collection: workers = 0 runs the episodes in this process; W > 0 runs W MultiSyncCollector workers."""
+    """Collection: workers = 0 runs the episodes in this process; W > 0 runs W MultiSyncCollector workers
+    (backend=local) or W remote collectors on Ray (backend=ray)."""
 
     workers: int = 0
     parallel_episodes: int = 30  # the paper's 30 parallel workers: episodes collected side by side per update
@@ -117,9 +119,29 @@ class CollectorConfig:
     # true: each update gets parallel_episodes whole episodes, started together and played to their end (the
     # paper's collection; `steps` is then unused); false: fixed-length batches that cut episodes (ours)
     whole_episodes: bool = False
+    # local: this machine (in-process or MultiSyncCollector workers); ray: `workers` remote collectors on Ray
+    backend: str = "local"
+    # backend=ray: null = a local Ray started by the run; "auto" (this machine's cluster); host:port; ray://host:port
+    ray_address: Optional[str] = None
+    ray_num_cpus: Optional[int] = None  # the local Ray's CPUs (null = this machine's cores, at least `workers`)
 
     def __post_init__(self):
         _positive("collector", "workers", self.workers, integer=True, zero=True)
+        _positive("collector", "ray_num_cpus", self.ray_num_cpus, integer=True, allow_none=True)
+        if self.backend not in ("local", "ray"):
+            raise ConfigError(f"collector.backend={self.backend!r}: choose local or ray")
+        if self.backend == "ray" and (self.workers < 1 or self.whole_episodes):
+            raise ConfigError(
+                f"collector.backend=ray runs collector.workers remote collectors of fixed-length batches, but "
+                f"collector.workers={self.workers}, collector.whole_episodes={str(self.whole_episodes).lower()}: "
+                "set collector.workers>=1 and collector.whole_episodes=false (or collector.backend=local)"
+            )
+        addr = self.ray_address
+        if addr is not None and addr != "auto" and not re.fullmatch(r"(ray://)?[^\s:/]+:\d{1,5}", addr):
+            raise ConfigError(
+                f"collector.ray_address={addr!r}: use null (a local Ray), auto (the cluster on this machine), "
+                "host:port or ray://host:port"
+            )
         _positive("collector", "parallel_episodes", self.parallel_episodes, integer=True)
         _positive("collector", "envs_per_worker", self.envs_per_worker, integer=True, allow_none=True)
         _positive("collector", "steps", self.steps, integer=True)

@@ -1,5 +1,6 @@
-"""Collection with TorchRL: in-process (workers = 0) or W synchronous worker processes, each running one
-batched environment of E episodes; or, for the paper's protocol, batches of E whole episodes (WholeEpisodes)."""
+"""Collection with TorchRL: in-process (workers = 0) or W synchronous worker processes (or Ray remote
+collectors: ray_collect.py), each running one batched environment of E episodes; or, for the paper's
+protocol, batches of E whole episodes (WholeEpisodes)."""
 
 from __future__ import annotations
 
@@ -36,9 +37,11 @@ class EnvMaker:
 
 
 def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: int, seed: int,
-                   whole_episodes: bool = False):
+                   whole_episodes: bool = False, backend: str = "local", ray_address: str | None = None,
+                   ray_num_cpus: int | None = None):
     """-> (collector, the in-process env whose episodes a checkpoint can carry, or None). A batch comes back
-    as [workers * envs, steps], or [envs, longest episode] with whole_episodes."""
+    as [workers * envs, steps], or [envs, longest episode] with whole_episodes; backend="ray" runs the
+    workers as Ray remote collectors (ray_collect.py)."""
     env_cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
     if whole_episodes:  # every batch starts fresh episodes: nothing in flight for a checkpoint to carry
         return WholeEpisodes(EnvMaker(env_cfg, envs_per_worker, seed)(), policy), None
@@ -48,6 +51,10 @@ def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: i
             env, policy, frames_per_batch=envs_per_worker * steps, total_frames=-1, auto_register_policy_transforms=False
         ), env
     makers = [EnvMaker(env_cfg, envs_per_worker, seed, worker=w) for w in range(workers)]
+    if backend == "ray":
+        from atc_torchrl.training.ray_collect import make_ray_collector
+
+        return make_ray_collector(makers, policy, workers * envs_per_worker * steps, ray_address, ray_num_cpus), None
     # Spawned workers wait for their first weights for WEIGHT_SYNC_TIMEOUT s (torchrl 0.14: 60 s; a second
     # constant, TORCHRL_WEIGHT_SYNC_TIMEOUT, 120 s); 30 workers importing torch on 2 cores take longer than
     # that to start. Workers read both when they import torchrl, after this process has set them.
