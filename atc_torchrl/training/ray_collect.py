@@ -21,10 +21,14 @@ PROBE_TIMEOUT_S = 10.0  # a live remote collector answers a liveness probe withi
 
 
 class RemoteCollector(Collector):
-    """The Collector each Ray actor runs; it does not print its whole policy to the driver's log at start."""
+    """The Collector each Ray actor runs. Ray names an actor's log lines by its repr: Collector's spans the
+    whole policy, printed to the driver's log as each actor starts."""
 
     def print_remote_collector_info(self):
         pass
+
+    def __repr__(self) -> str:
+        return "RemoteCollector"
 
 
 def import_ray():
