@@ -18,9 +18,10 @@ def budget_text(opts: Options) -> str:
 
 def _jobs(opts: Options, seed: int) -> dict[str, Job]:
     source = training_job(opts, "d2mav_a", "C", seed)
+    # from C before scratch: the short transfer run reports first, the long scratch run resumes later
     return {"source": source,
-            "scratch": training_job(opts, "d2mav_a", "D", seed),
-            "from C": training_job(opts, "d2mav_a", "D", seed, tag="fromC", init_from=source)}
+            "from C": training_job(opts, "d2mav_a", "D", seed, tag="fromC", init_from=source),
+            "scratch": training_job(opts, "d2mav_a", "D", seed)}
 
 
 def jobs(opts: Options) -> list[Job]:
