@@ -166,3 +166,20 @@ def test_list_prints_each_experiment_its_budget_and_progress(out, capsys):
     for name in EXPERIMENTS:
         assert f"{name} " in text and str(out / name / f"{name}.md") in text
     assert "budget tiny" in text and "3 jobs (3 done)" in text  # transfer: C, D from scratch, D from C
+
+
+def test_a_transfer_job_resumes_from_its_own_last_checkpoint(out, caplog):
+    """A job started with init_from= resumes from its last.pt alone (train refuses resume= with init_from=)."""
+    job = out / "runs" / "d2mav_a_D_s0_fromC"
+    before = json.loads((job / "result.json").read_text())
+    (job / "result.json").unlink()  # as if the session had ended mid-run
+    log = logging.getLogger("atc_torchrl")
+    log.addHandler(caplog.handler)
+    try:
+        assert main(["transfer", *ARGS, "--out", str(out)]) == 0
+    finally:
+        log.removeHandler(caplog.handler)
+    assert f"job d2mav_a_D_s0_fromC: resumed from {job / 'checkpoints' / 'last.pt'}" in caplog.text
+    assert "d2mav_a_D_s0_fromC: failed" not in caplog.text
+    after = json.loads((job / "result.json").read_text())
+    assert after["iterations"] == before["iterations"] + 1 and after["job"] == before["job"]

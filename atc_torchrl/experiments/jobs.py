@@ -138,8 +138,8 @@ def _train(job: Job, out: str) -> Outcome:
     d = run_dir(Path(out), job.name)
     last = d / "checkpoints" / "last.pt"
     overrides = list(job.overrides)
-    if last.is_file():
-        overrides.append(f"resume={last}")
+    if last.is_file():  # resume continues the job's own weights: its init_from= applied when it started
+        overrides = [o for o in overrides if not o.startswith("init_from=")] + [f"resume={last}"]
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
