@@ -77,5 +77,5 @@ checkpoint:
   select_episodes: 50
 seed: 0
 threads: 1
-resume: null
+resume: /work/main/experiments/runs/d2mav_a_D_s0/checkpoints/last.pt
 init_from: null
