@@ -32,7 +32,8 @@ from omegaconf import DictConfig
 from atc_torchrl.config import typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError, WriteError
-from atc_torchrl.evaluation.cli import _make_dir, _set_path, compose_config, env_overrides, run_command
+from atc_torchrl.evaluation.cli import (_make_dir, _set_path, check_policy_source, compose_config, env_overrides,
+                                        run_command)
 from atc_torchrl.evaluation.evaluate import MODES
 
 log = logging.getLogger("atc_torchrl")
@@ -61,19 +62,9 @@ class ReplayConfig:
     env: EnvConfig = field(default_factory=EnvConfig)  # only the fields given as env.FIELD=... apply
 
     def __post_init__(self):
-        for name in ("every", "dpi", "fps", "threads"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"{name} = {v!r}: must be a positive integer")
-        if self.aircraft is not None and self.aircraft < 1:
-            raise ConfigError(f"aircraft = {self.aircraft!r}: must be a positive integer")
+        check_policy_source(self, ("every", "dpi", "fps", "threads"), SCRIPTED)
         if not self.near_nm > 0:
             raise ConfigError(f"near_nm = {self.near_nm!r}: must be a positive distance in nm (e.g. 5)")
-        if (self.checkpoint is None) == (self.policy is None):
-            raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=" + "|".join(SCRIPTED)
-                              + " (a scripted one)")
-        if self.policy is not None and self.policy not in SCRIPTED:
-            raise ConfigError(f"policy = {self.policy!r}: choose one of {list(SCRIPTED)} (or give checkpoint=PATH)")
         if self.policy is not None and self.mode is not None:
             raise ConfigError(f"mode={self.mode}: the scripted policy {self.policy} has one mode only; leave it out")
         if self.mode is not None and self.mode not in MODES:

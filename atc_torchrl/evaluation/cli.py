@@ -47,6 +47,22 @@ SCRIPTED = ("random", "hold", "rules", "mvp")  # mvp: always-hold under BlueSky'
 MODE_CHOICES = ("both", *MODES)
 
 
+def check_policy_source(opts, counts, scripted):
+    """The checks every command that plays one policy shares (evaluation, replay): the `counts` fields are
+    positive integers, aircraft too when given, and exactly one of checkpoint= and policy= (one of `scripted`)."""
+    for name in counts:
+        v = getattr(opts, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{name} = {v!r}: must be a positive integer")
+    if opts.aircraft is not None and opts.aircraft < 1:
+        raise ConfigError(f"aircraft = {opts.aircraft!r}: must be a positive integer")
+    if (opts.checkpoint is None) == (opts.policy is None):
+        raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=" + "|".join(scripted)
+                          + " (a scripted reference)")
+    if opts.policy is not None and opts.policy not in scripted:
+        raise ConfigError(f"policy = {opts.policy!r}: choose one of {list(scripted)} (or give checkpoint=PATH)")
+
+
 @dataclass
 class EvalConfig:
     checkpoint: Optional[str] = None  # a .pt file written by train.py (its config gives network and env)
@@ -68,17 +84,7 @@ class EvalConfig:
     env: EnvConfig = field(default_factory=EnvConfig)  # only the fields given as env.FIELD=... apply
 
     def __post_init__(self):
-        for name in ("episodes", "num_envs", "workers", "threads"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"{name} = {v!r}: must be a positive integer")
-        if self.aircraft is not None and self.aircraft < 1:
-            raise ConfigError(f"aircraft = {self.aircraft!r}: must be a positive integer")
-        if (self.checkpoint is None) == (self.policy is None):
-            raise ConfigError("give either checkpoint=PATH (a trained policy) or policy=" + "|".join(SCRIPTED)
-                              + " (a scripted reference)")
-        if self.policy is not None and self.policy not in SCRIPTED:
-            raise ConfigError(f"policy = {self.policy!r}: choose one of {list(SCRIPTED)} (or give checkpoint=PATH)")
+        check_policy_source(self, ("episodes", "num_envs", "workers", "threads"), SCRIPTED)
         if self.mode not in MODE_CHOICES:
             raise ConfigError(f"mode = {self.mode!r}: choose one of {list(MODE_CHOICES)}")
         if self.greedy is not None:  # the old spelling
