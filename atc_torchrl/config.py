@@ -14,6 +14,8 @@ import re
 from dataclasses import asdict, dataclass, field
 from typing import Any, Optional
 
+import torch
+
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -238,11 +240,25 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     seed: int = 0
     threads: int = 2  # learner's torch threads (set explicitly: MultiSyncCollector would lower it)
+    # cpu, or cuda / cuda:N: the batched simulator, the policy, GAE and the loss on that GPU, in this
+    # process (collector.workers=0; raise collector.parallel_episodes for thousands of episodes side by side)
+    device: str = "cpu"
     resume: Optional[str] = None  # a checkpoint (.pt) to continue: counters, optimiser, RNG streams, episodes
     init_from: Optional[str] = None  # a checkpoint whose network weights start this run (transfer study)
 
     def __post_init__(self):
         _positive("", "threads", self.threads, integer=True)
+        check_device(self.device, "device")
+        if self.device != "cpu":
+            c = self.collector
+            if c.workers or c.backend != "local":
+                raise ConfigError(
+                    f"device={self.device} runs the simulator on the GPU in this process, but collector.workers="
+                    f"{c.workers} (backend {c.backend}): set collector.workers=0 and give the GPU many episodes "
+                    "with collector.parallel_episodes (e.g. 4096), or use device=cpu")
+            if self.env.simulator != "vector":
+                raise ConfigError(f"device={self.device}: env.simulator={self.env.simulator} runs on the CPU; "
+                                  "use device=cpu (or env.simulator=vector)")
         if self.resume and self.init_from:
             raise ConfigError("resume and init_from are both set: resume continues a run, init_from starts a new one")
         epw = self.collector.envs_per_process
@@ -256,6 +272,26 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def check_device(device: Any, name: str) -> str:
+    """cpu, cuda or cuda:N (the form, not whether this machine has one: a GPU run's saved config must still
+    load on a CPU machine; the run itself checks that the device exists: require_device)."""
+    if not (isinstance(device, str) and re.fullmatch(r"cpu|cuda(:\d+)?", device)):
+        raise ConfigError(f"{name} = {device!r}: use cpu, cuda or cuda:N")
+    return device
+
+
+def require_device(device: str) -> torch.device:
+    """The torch.device of `device`, or one ConfigError when this machine has no such GPU."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if (dev.index or 0) >= n:
+            build = f"torch {torch.__version__}" + ("" if torch.version.cuda else ", a CPU-only build")
+            raise ConfigError(f"device={device}: this machine has {n} CUDA device(s) visible to {build}; use "
+                              "device=cpu, or run on a GPU machine with a CUDA build of torch")
+    return dev
 
 
 def to_train_config(cfg: Any) -> TrainConfig:

@@ -91,6 +91,16 @@ class ATCEnv(EnvBase):
         self._restored = False  # load_state_dict: the next full reset continues the restored episodes
         self._bs1, self._bs2 = torch.Size([num_envs]), torch.Size([num_envs, cfg.aircraft])
         self._all = torch.ones(num_envs, dtype=torch.bool, device=self.device)
+        # sync_free (the GPU path): no step reads a tensor on the host (full-width graphs, both intruder
+        # selections merged on the device, done episodes restarted by mask in maybe_reset).
+        self.sync_free = cfg.sync_free is True or (cfg.sync_free == "auto" and self.device.type == "cuda")
+        if self.sync_free and not self.sim.restorable:
+            raise ConfigError(f"env.sync_free (or a CUDA device) needs the batched simulator, not {self.sim.name}: "
+                              "set env.simulator=vector, or run BlueSky on the CPU with env.sync_free=false")
+        # A new episode starts with one aircraft per route: its first observation fits a compacted width
+        # known now (the sync-free reset observes fresh episodes at it, not at M).
+        self._routes_max = int(self.sectors.num_routes.max())
+        self._fresh_width = next((w for w in WIDTHS if self._routes_max <= w < self.m), self.m)
         # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode.
         # A step is two graphs: the step (motion, separation, reward, LOS, departures, arrivals) and the
         # observation (intruder selection, features, flags, statistics), each specialised to the compacted
@@ -199,7 +209,7 @@ class ATCEnv(EnvBase):
         if not self.sim.restorable or self._obs is None:
             return None
         return {"state": self.state.to_dict(), "obs": self._obs.to_dict(), "rng": self.rng.get_state(),
-                "episodes_started": self.episodes_started}
+                "episodes_started": int(self.episodes_started)}
 
     def load_state_dict(self, saved: dict) -> TensorDict:
         """Continue the episodes of `state_dict()`; -> the current observation. A state of another shape
@@ -226,7 +236,7 @@ class ATCEnv(EnvBase):
         """One message that names what to replay (episode, env seed, case, sector, step) and the cause."""
         t = int(self.state["t"].max())
         where = getattr(self.sim, "describe", lambda: "")()
-        msg = (f"{self.sim.name} simulator failed in episode {self.episodes_started - 1} (env seed {self.seed_value}, "
+        msg = (f"{self.sim.name} simulator failed in episode {int(self.episodes_started) - 1} (env seed {self.seed_value}, "
                f"case {self.cfg.case}{', ' + where if where else ''}, step {t}): {type(exc).__name__}: {exc}")
         report_failure(msg)  # in a collector worker: the learner reads it and raises it (no hang, no guessing)
         return SimulatorError(msg)
@@ -235,7 +245,8 @@ class ATCEnv(EnvBase):
         st = self._empty_state(n)
         ns = self.sectors.num_routes.shape[0]
         sector = torch.randint(0, ns, (n,), generator=self.rng, device=self.device)
-        arrival, local = draw_arrivals(self.sectors.num_routes[sector], self.m, self.gap_min, self.gap_max, self.rng)
+        arrival, local = draw_arrivals(self.sectors.num_routes[sector], self.m, self.gap_min, self.gap_max, self.rng,
+                                       self._routes_max)
         st["sector"] = sector
         st["arrival"] = arrival
         st["route"] = self.sectors.route_offset[sector].unsqueeze(-1) + local
@@ -262,6 +273,8 @@ class ATCEnv(EnvBase):
 
     def _reset_episodes(self, tensordict):
         reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is not None and self.sync_free and self._obs is not None:
+            return self._reset_by_mask(reset.reshape(self.num_envs))
         if reset is None and self._restored:
             self._restored = False
             return self._obs
@@ -295,6 +308,40 @@ class ATCEnv(EnvBase):
         self._obs_of = self._fingerprint()
         self._obs_closest, self._over_env = self._selection
         return self._obs
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """After each step: sync_free restarts the done episodes by mask (no host check whether any is done,
+        as torchrl's maybe_reset makes); otherwise torchrl's."""
+        if not self.sync_free:
+            return super().maybe_reset(tensordict)
+        obs = self._guarded(self._reset_by_mask, tensordict.get("done").reshape(self.num_envs))
+        return tensordict.update(obs)
+
+    def _reset_by_mask(self, reset: torch.Tensor) -> TensorDictBase:
+        """Episodes `reset` [E] restart, the others go on; -> the observation of all. Fixed shapes, nothing read
+        on the host: every episode draws a fresh start (kept where reset) and is observed at the small width a
+        start fits (one aircraft per route), merged into the last observation where reset. A fresh episode's
+        intruders come in slot order (at most routes - 1 of them: none over K) even in a batch that selects by
+        distance, which only an order-sensitive network (the LSTM baselines) could tell."""
+        e = self.num_envs
+        fresh = self._new_episodes(e)
+        where = lambda old, new: torch.where(reset.view(-1, *(1,) * (old.dim() - 1)), new, old)  # noqa: E731
+        self.state = self.state.apply(where, fresh)
+        self.episodes_started = self.episodes_started + reset.sum()  # a device count until read
+        self.sim.start(self.state, reset)
+        not_done = torch.zeros(e, 1, dtype=torch.bool, device=self.device)
+        o = _flags_in(self._observe_fn({k: fresh.get(k) for k in STATE_KEYS}, not_done, not_done, reset,
+                                       self._fresh_width), OBS_FLAGS)
+        self.state.set("intruder_overflow", torch.where(reset, o["overflow"], self.state.get("intruder_overflow")))
+        sim_stats = {k: v.to(self.device) for k, v in self.sim.stats().items()}
+        self._obs = self._obs.apply(where, self._tds(o, sim_stats, e)[0])
+        self._obs_of = self._fingerprint()
+        self._over_env = torch.where(reset, o["over_env"], self._over_env)
+        return self._obs
+
+    def _width(self, active: torch.Tensor) -> int:
+        """The compacted width of the step's graphs (active_width); sync_free: always M (no host read)."""
+        return self.m if self.sync_free else active_width(active)
 
     def _observe_restarted(self, idx, keep, fresh):
         """The reset observation when only episodes `idx` (drawn as `fresh`) are new: theirs is computed, the
@@ -330,14 +377,14 @@ class ATCEnv(EnvBase):
         action = tensordict.get(("agents", "action"))
         tensors = {k: st.get(k) for k in STATE_KEYS}
         step = self._step_tensors if self.sim.recording else self._step_fn  # recording: Python side effects
-        new, x = step(tensors, action, active_width(self.active))
+        new, x = step(tensors, action, self._width(self.active))
         _flags_in(new, STEP_FLAGS[:4])
         _flags_in(x, STEP_FLAGS[4:])
         for k, v in new.items():  # the graph's fresh tensors, of the state's shapes: no validation needed
             st._set_str(k, v, inplace=False, validated=True, non_blocking=False)
         self.sim.update(st, x["left_now"], x["entering"])
         # A second graph: inside one, the compiler recomputes the per-aircraft motion inside the pairwise loops.
-        w = active_width(new["entered"] & ~new["left"])
+        w = self._width(new["entered"] & ~new["left"])
         o = _flags_in(self._observe_fn({**tensors, **new}, x["done"], x["truncated"], self._all, w), OBS_FLAGS)
         st._set_str("intruder_overflow", o["overflow"], inplace=False, validated=True, non_blocking=False)
         obs, out = self._finish(o, x["reward"])
@@ -403,7 +450,7 @@ class ATCEnv(EnvBase):
         self.rng.set_state(saved)
         done, truncated = (torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device) for _ in range(2))
         hold = torch.full((self.num_envs, self.m), HOLD, dtype=torch.long, device=self.device)
-        for w in sorted({*(w for w in WIDTHS if w < self.m), self.m}):
+        for w in sorted({self._fresh_width, self.m} if self.sync_free else {*(w for w in WIDTHS if w < self.m), self.m}):
             self._step_fn(st, hold, w)
             self._observe_fn(st, done, truncated, self._all, w)  # (two tensors: the graphs guard on aliasing)
         return time.perf_counter() - t0
@@ -423,7 +470,7 @@ class ATCEnv(EnvBase):
         if not isinstance(count_overflow, torch.Tensor):  # one graph for every case: always a mask
             count_overflow = self._all if count_overflow else ~self._all
         o = self._observe_fn({k: st.get(k) for k in STATE_KEYS}, episode_done, truncated, count_overflow,
-                             active_width(self.active))
+                             self._width(self.active))
         _flags_in(o, OBS_FLAGS)
         if update:
             st.set("intruder_overflow", o["overflow"])
@@ -473,8 +520,12 @@ class ATCEnv(EnvBase):
 
     def _finish(self, o: dict, reward=None):
         """-> (observation TensorDict, step output with the reward or None), after the rare closest-K case."""
-        closest = bool(o["any_over"])
-        if closest:
+        if self.sync_free:  # both selections, the closest-K one taken on the device where some ownship needs it
+            closest = o["any_over"]
+            intruders, maskf = self._closest_fn({k: self.state.get(k) for k in STATE_KEYS})
+            o["intruders"] = torch.where(closest, intruders, o["intruders"])
+            o["intruder_maskf"] = torch.where(closest, maskf, o["intruder_maskf"])
+        elif closest := bool(o["any_over"]):
             o["intruders"], o["intruder_maskf"] = self._closest_fn({k: self.state.get(k) for k in STATE_KEYS})
         self._selection = closest, o["over_env"]  # how this observation selected its intruders
         sim_stats = {k: v.to(self.device) for k, v in self.sim.stats().items()}

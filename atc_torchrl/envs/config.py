@@ -73,6 +73,11 @@ class EnvConfig:
     # Costs a one-time compile per process and shape (seconds, cached on disk); worth it for long runs.
     # auto: when a process runs >= 16 episodes side by side.
     compile: Any = "auto"
+    # No host round trip per step (the GPU path): full-width graphs instead of compaction to the active
+    # slots, both intruder selections computed and merged on the device, resets merged by mask. Same
+    # trajectories for the same draws; compaction and its synchronisations only pay on the CPU.
+    # auto: on for a CUDA device. (The policy follows its input's device: models/policy.py ActiveSlotsNet.)
+    sync_free: Any = "auto"
     reward: RewardConfig = field(default_factory=RewardConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     bluesky: BlueSkyConfig = field(default_factory=BlueSkyConfig)
@@ -99,6 +104,8 @@ class EnvConfig:
             raise ConfigError(f"env.performance = {self.performance!r}: choose one of {sorted(PERFORMANCE_MODELS)}")
         if self.compile not in (True, False, "auto"):
             raise ConfigError(f"env.compile = {self.compile!r}: must be true, false or auto")
+        if self.sync_free not in (True, False, "auto"):
+            raise ConfigError(f"env.sync_free = {self.sync_free!r}: must be true, false or auto")
         if self.simulator not in SIMULATORS:
             raise ConfigError(f"env.simulator = {self.simulator!r}: choose one of {SIMULATORS}")
         bdt = self.bluesky.dt_s

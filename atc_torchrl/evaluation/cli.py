@@ -36,7 +36,7 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from atc_torchrl.config import typed
+from atc_torchrl.config import check_device, require_device, typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError, WriteError
 from atc_torchrl.evaluation.evaluate import MODES
@@ -85,6 +85,7 @@ class EvalConfig:
 
     def __post_init__(self):
         check_policy_source(self, ("episodes", "num_envs", "workers", "threads"), SCRIPTED)
+        check_device(self.device, "device")
         if self.mode not in MODE_CHOICES:
             raise ConfigError(f"mode = {self.mode!r}: choose one of {list(MODE_CHOICES)}")
         if self.greedy is not None:  # the old spelling
@@ -138,6 +139,7 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     from atc_torchrl.utils.seeding import derive_seed
 
     opts: EvalConfig = typed(EvalConfig, cfg)
+    require_device(opts.device)
     if opts.greedy is not None:
         log.warning("greedy=%s is deprecated: it means mode=%s (mode=both plays the two side by side)",
                     str(opts.greedy).lower(), opts.mode)

@@ -108,6 +108,6 @@ class LogitsPolicy(TensorDictModuleBase):
             action = logits.argmax(-1)
         else:
             probs = torch.softmax(logits.float(), -1).reshape(-1, logits.shape[-1]).cpu()
-            action = torch.multinomial(probs, 1, generator=self.generator).view(logits.shape[:-1])
+            action = torch.multinomial(probs, 1, generator=self.generator).view(logits.shape[:-1]).to(logits.device)
         td.set(("agents", "action"), action)
         return td

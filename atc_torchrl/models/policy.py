@@ -96,12 +96,21 @@ class ActiveSlotsNet(nn.Module):
     every row's result is the same as in one block (padding is exact), only the work shrinks.
     """
 
-    def __init__(self, net: nn.Module):
+    def __init__(self, net: nn.Module, sync_free: bool | None = None):
         super().__init__()
         self.net = net
+        # sync_free: every slot at full intruder width, nothing read on the host (the GPU path, where
+        # compaction's row counts would be a device-to-host round trip per call); None: on for CUDA inputs.
+        self.sync_free = sync_free
 
     def forward(self, observation, intruders, intruder_mask, mask):
         lead = mask.shape
+        if mask.is_cuda if self.sync_free is None else self.sync_free:
+            logits, value = self.net(observation.reshape(-1, observation.shape[-1]),
+                                     intruders.reshape(-1, *intruders.shape[-2:]),
+                                     intruder_mask.reshape(-1, intruder_mask.shape[-1]))
+            keep = mask.reshape(-1, 1)  # empty slots: zeros, as below
+            return (torch.where(keep, logits, 0.0).view(*lead, -1), torch.where(keep, value, 0.0).view(*lead, -1))
         idx = mask.reshape(-1).nonzero().squeeze(-1)
         obs = observation.reshape(-1, observation.shape[-1])[idx]
         intr = intruders.reshape(-1, *intruders.shape[-2:])[idx]

@@ -9,15 +9,17 @@ import torch
 
 
 def draw_arrivals(
-    num_routes: torch.Tensor, aircraft: int, min_gap: int, max_gap: int, generator: torch.Generator
+    num_routes: torch.Tensor, aircraft: int, min_gap: int, max_gap: int, generator: torch.Generator,
+    r_max: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Arrival steps and local route indices, [n, aircraft] each, ordered by arrival (slot k = k-th arrival).
 
     One aircraft enters on every route at step 0; after that each route draws its next inter-arrival time
     uniformly from min_gap..max_gap steps, until `aircraft` have entered (ties go to the lower route index).
-    `num_routes` [n] holds each episode's route count (case D mixes sectors with 2 and 3 routes).
+    `num_routes` [n] holds each episode's route count (case D mixes sectors with 2 and 3 routes); r_max, at
+    least its largest, is read from it when not given (a host read: the sync-free path passes it).
     """
-    n, r_max = num_routes.shape[0], int(num_routes.max())
+    n, r_max = num_routes.shape[0], int(num_routes.max()) if r_max is None else r_max
     device = num_routes.device
     gaps = torch.randint(min_gap, max_gap + 1, (n, r_max, aircraft), generator=generator, device=device)
     gaps[:, :, 0] = 0

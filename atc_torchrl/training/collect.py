@@ -38,17 +38,19 @@ class EnvMaker:
 
 def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: int, seed: int,
                    whole_episodes: bool = False, backend: str = "local", ray_address: str | None = None,
-                   ray_num_cpus: int | None = None):
+                   ray_num_cpus: int | None = None, device="cpu"):
     """-> (collector, the in-process env whose episodes a checkpoint can carry, or None). A batch comes back
     as [workers * envs, steps], or [envs, longest episode] with whole_episodes; backend="ray" runs the
-    workers as Ray remote collectors (ray_collect.py)."""
+    workers as Ray remote collectors (ray_collect.py). device: the in-process env's (workers = 0; the
+    policy is already there), and the batch's."""
     env_cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
     if whole_episodes:  # every batch starts fresh episodes: nothing in flight for a checkpoint to carry
-        return WholeEpisodes(EnvMaker(env_cfg, envs_per_worker, seed)(), policy), None
+        return WholeEpisodes(EnvMaker(env_cfg, envs_per_worker, seed, device=device)(), policy), None
     if workers == 0:
-        env = EnvMaker(env_cfg, envs_per_worker, seed)()
+        env = EnvMaker(env_cfg, envs_per_worker, seed, device=device)()
         return Collector(
-            env, policy, frames_per_batch=envs_per_worker * steps, total_frames=-1, auto_register_policy_transforms=False
+            env, policy, frames_per_batch=envs_per_worker * steps, total_frames=-1, auto_register_policy_transforms=False,
+            track_traj_ids=False,  # unused here; its per-step "any trajectory ended?" is a host read on a GPU
         ), env
     makers = [EnvMaker(env_cfg, envs_per_worker, seed, worker=w) for w in range(workers)]
     if backend == "ray":
@@ -93,15 +95,18 @@ class WholeEpisodes:
         td = env.reset()
         ended = torch.zeros(env.num_envs, 1, dtype=torch.bool, device=env.device)
         steps = []
+        # On a GPU "have all ended?" is a host read: asked every 8 steps (the extra steps of ended episodes have
+        # no active aircraft and no done flags, so they train nothing and record nothing).
+        every = 8 if env.device.type == "cuda" else 1
         with set_exploration_type(ExplorationType.RANDOM):  # sample actions, as torchrl's collectors do
-            for _ in range(env.max_steps):
+            for t in range(env.max_steps):
                 td = env.step(self.policy(td))
                 nxt = td.get("next")
                 for key in ("done", "terminated", "truncated"):
                     nxt.set(key, nxt.get(key) & ~ended)
                 ended = ended | nxt.get("done")
                 steps.append(td)
-                if bool(ended.all()):
+                if (t + 1) % every == 0 and bool(ended.all()):
                     break
                 td = step_mdp(td, keep_other=False, reward_keys=env.reward_keys, done_keys=env.done_keys,
                               action_keys=env.action_keys)

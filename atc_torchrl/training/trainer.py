@@ -40,7 +40,7 @@ from tqdm import tqdm
 from atc_torchrl.checkpoint import (
     checkpoint_config, load_checkpoint, load_model_weights, save_checkpoint,
 )
-from atc_torchrl.config import TrainConfig, to_train_config, typed
+from atc_torchrl.config import TrainConfig, require_device, to_train_config, typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError, Interrupted, TrainingDiverged, WorkerFailure
 from atc_torchrl.models import make_actor_critic
@@ -120,8 +120,10 @@ class Trainer:
     def _build(self):
         cfg = self.cfg
         torch.set_num_threads(cfg.threads)
-        torch.manual_seed(derive_seed(cfg.seed, "torch"))
+        self.device = require_device(cfg.device)
+        torch.manual_seed(derive_seed(cfg.seed, "torch"))  # (seeds CUDA's generators too)
         self.actor, critic = make_actor_critic(cfg.model.name, **cfg.model.net_kwargs())
+        self.actor.to(self.device)  # the critic shares its body
         self.body = self.actor.module[0]
         self.loss = make_loss(self.actor, critic, cfg.algo)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=cfg.algo.lr)
@@ -144,7 +146,8 @@ class Trainer:
         c = cfg.collector
         self.collector, self.env = make_collector(cfg.env, self.actor, c.workers, c.envs_per_process, c.steps, cfg.seed,
                                                   whole_episodes=c.whole_episodes, backend=c.backend,
-                                                  ray_address=c.ray_address, ray_num_cpus=c.ray_num_cpus)
+                                                  ray_address=c.ray_address, ray_num_cpus=c.ray_num_cpus,
+                                                  device=self.device)
         self._restore_episodes()
         (self.run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
         self.loggers = make_loggers(cfg.logger, self.run_dir, self.run_dir.name)
@@ -181,6 +184,7 @@ class Trainer:
         self.tracker.load_state_dict(ck["tracker"])
         self.gen.set_state(ck["rng"]["minibatches"])
         torch.set_rng_state(ck["rng"]["torch"])
+        self._set_cuda_rng(ck["rng"])
         c = self.counters
         rule = c["best_rule"] or ("training_window" if math.isfinite(c["best_score"]) else "")  # older checkpoints
         if rule and rule != self.rule:  # the scores are not comparable: the first candidate of this run wins
@@ -209,6 +213,12 @@ class Trainer:
             self.collector.reset()  # the collector's first observation: the restored episodes
             log.info("the in-process simulator state is restored: the run continues the same episodes")
         torch.set_rng_state(ck["rng"]["torch"])  # after building: construction may draw random numbers
+        self._set_cuda_rng(ck["rng"])
+
+    def _set_cuda_rng(self, rng: dict):
+        """The saved CUDA generator (action sampling on the GPU), when both runs use the GPU."""
+        if self.device.type == "cuda" and "cuda" in rng:
+            torch.cuda.set_rng_state(rng["cuda"], self.device)
 
     # ----- phases --------------------------------------------------------------------------------------
     def _phase(self, name: str, fn, *args):
@@ -310,10 +320,10 @@ class Trainer:
 
         threads = torch.get_num_threads()
         try:
-            with torch.random.fork_rng(devices=[]):
+            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
                 torch.set_num_threads(1)
                 played = evaluate_modes(self.body.module, self.cfg.env, n, num_envs=min(50, n), seed=self.cfg.seed,
-                                        stream=stream, progress=progress)
+                                        stream=stream, progress=progress, device=self.device)
         finally:
             torch.set_num_threads(threads)
         return {mode: summary for mode, (summary, _) in played.items()}
@@ -444,7 +454,8 @@ class Trainer:
             "optim": self.optim.state_dict(),
             "counters": dict(self.counters),
             "tracker": self.tracker.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "minibatches": self.gen.get_state()},
+            "rng": {"torch": torch.get_rng_state(), "minibatches": self.gen.get_state(),
+                    **({"cuda": torch.cuda.get_rng_state(self.device)} if self.device.type == "cuda" else {})},
         }
         state = self.env.state_dict() if (env and self.env is not None) else None
         if state is not None:  # in-process: the simulator is tensors, so a resumed run continues the same episodes

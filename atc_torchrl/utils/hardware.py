@@ -17,6 +17,13 @@ def native_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def use_bf16(setting) -> bool:
-    """algo.bf16: true / false, or "auto" = where the CPU has native bf16."""
-    return native_bf16() if setting == "auto" else bool(setting)
+def use_bf16(setting, device_type: str = "cpu") -> bool:
+    """algo.bf16: true / false, or "auto" = where the device has native bf16 (this CPU, or a CUDA GPU that
+    supports it)."""
+    if setting != "auto":
+        return bool(setting)
+    if device_type == "cuda":
+        import torch
+
+        return torch.cuda.is_bf16_supported()
+    return native_bf16()
