@@ -117,6 +117,15 @@ def test_sync_free_policy_pass_matches_the_compacted_one():
     torch.testing.assert_close(vf, vc, atol=1e-5, rtol=1e-5)
 
 
+def test_training_runs_on_the_sync_free_env(tmp_path):
+    """The trainer's side of the GPU path (GAE, the update, resets inside batches) on the CPU."""
+    from atc_torchrl.training.trainer import train
+    from tests.test_training import CROSS as CROSS_OVERRIDES, config
+
+    result = train(config(*CROSS_OVERRIDES, "env.sync_free=true", "train.iterations=5"), tmp_path)
+    assert result["iterations"] == 5 and result["episodes"] > 0  # episodes ended and restarted by mask
+
+
 def test_device_settings_fail_with_one_clear_error():
     with pytest.raises(ConfigError, match="use cpu, cuda or cuda:N"):
         to_train_config({"device": "gpu"})
