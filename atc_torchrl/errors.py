@@ -42,3 +42,8 @@ class Interrupted(RuntimeError):
     def __init__(self, signum: int, message: str):
         super().__init__(message)
         self.signum = signum
+
+    def __reduce__(self):
+        # Picklable (a worker process sends it back): otherwise the pool cannot read the first stopped job's
+        # result, counts itself broken and SIGTERMs the other jobs a second time ("stop now", no checkpoint).
+        return type(self), (self.signum, str(self))

@@ -89,7 +89,9 @@ def execute(tasks: list, workers: int, call: Callable, after: Callable, ok: dict
         running = {}
         try:
             while pending or running:
-                for t in ready():
+                # Submit only what a free worker starts now: a task waiting in the pool's queue would still
+                # start after a Ctrl-C (the pool cannot cancel what it has queued).
+                for t in ready()[:max(0, workers - len(running))]:
                     pending.remove(t)
                     fn, args = call(t)
                     running[pool.submit(fn, *args)] = t
