@@ -117,6 +117,19 @@ def test_sync_free_policy_pass_matches_the_compacted_one():
     torch.testing.assert_close(vf, vc, atol=1e-5, rtol=1e-5)
 
 
+def test_the_lstm_baselines_gpu_pass_matches_the_packed_one():
+    """D2MAV on a GPU reads its LSTM state at each row's length instead of packing (no host read)."""
+    from atc_torchrl.models.baselines import lstm_final_state
+
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(16, 8, batch_first=True)
+    h, lengths = torch.randn(64, 6, 16), torch.randint(0, 7, (64,))
+    lengths[0] = 0
+    packed, gathered = lstm_final_state(lstm, h, lengths), lstm_final_state(lstm, h, lengths, packed=False)
+    torch.testing.assert_close(gathered, packed)
+    assert (packed[0] == 0).all()
+
+
 def test_training_runs_on_the_sync_free_env(tmp_path):
     """The trainer's side of the GPU path (GAE, the update, resets inside batches) on the CPU."""
     from atc_torchrl.training.trainer import train
@@ -149,9 +162,9 @@ def test_bluesky_is_refused_by_the_sync_free_env():
 
 # ----- where a CUDA device is present ------------------------------------------------------------------------
 @CUDA
-@pytest.mark.parametrize("compile_", [False, True])
-def test_cuda_collection_never_synchronises(compile_):
-    actor, _ = make_actor_critic("d2mav_a", enc_dim=16, hidden_dim=32)
+@pytest.mark.parametrize("model, compile_", [("d2mav_a", False), ("d2mav_a", True), ("d2mav", False), ("d2ma", False)])
+def test_cuda_collection_never_synchronises(model, compile_):
+    actor, _ = make_actor_critic(model, enc_dim=16, hidden_dim=32)
     actor.to("cuda")
     collector, env = make_collector({**CROSS, "compile": compile_}, actor, 0, 64, 60, seed=0, device="cuda")
     assert env.sync_free

@@ -49,6 +49,22 @@ def _gather(x, idx):
     return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
 
 
+def lstm_final_state(lstm: nn.LSTM, h, lengths, packed: bool = True):
+    """The LSTM's state after each row's first `lengths` steps of h [N, K, F] (real entries first), zero for
+    an empty row. packed: over packed sequences (padding never computed; the lengths go to the host, as
+    pack_padded_sequence needs them there); otherwise over every column, read at column length - 1 (the LSTM
+    is causal, so the padding after it changes nothing): no host read, the GPU path."""
+    if packed:  # lengths >= 1 for packing; empty rows run one zero step, zeroed below
+        seq = pack_padded_sequence(h, lengths.clamp_min(1).cpu(), batch_first=True, enforce_sorted=False)
+        _, (h_n, _) = lstm(seq)  # h_n comes back in the input's row order
+        last = h_n[-1]
+    else:
+        out, _ = lstm(h)
+        at = (lengths - 1).clamp_min(0).view(-1, 1, 1).expand(-1, 1, out.shape[-1])
+        last = out.gather(1, at).squeeze(1)
+    return torch.where((lengths > 0).unsqueeze(-1), last, 0.0)
+
+
 class D2MAVNet(IntruderPolicyNet):
     """LSTM over the intruders, least relevant first and the most relevant LAST (the last inputs shape the
     final state most); the final hidden state takes the attention vector's place. Packed sequences, so
@@ -66,11 +82,7 @@ class D2MAVNet(IntruderPolicyNet):
     def summarize(self, s, own, intruders, mask):
         order = sort_intruders(relevance_key(own, intruders, self.sort), mask, closest_last=True)
         h = self.int_encoder(_gather(intruders, order))  # real intruders first, padding at the end
-        lengths = mask.sum(-1)
-        # pack_padded_sequence wants lengths >= 1 on the CPU; empty rows run one zero step, zeroed below
-        packed = pack_padded_sequence(h, lengths.clamp_min(1).cpu(), batch_first=True, enforce_sorted=False)
-        _, (h_n, _) = self.lstm(packed)  # h_n comes back in the input's row order
-        return torch.where((lengths > 0).unsqueeze(-1), h_n[-1], 0.0)
+        return lstm_final_state(self.lstm, h, mask.sum(-1), packed=not h.is_cuda)
 
 
 class D2MANet(IntruderPolicyNet):
