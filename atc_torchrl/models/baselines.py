@@ -82,7 +82,12 @@ class D2MAVNet(IntruderPolicyNet):
     def summarize(self, s, own, intruders, mask):
         order = sort_intruders(relevance_key(own, intruders, self.sort), mask, closest_last=True)
         h = self.int_encoder(_gather(intruders, order))  # real intruders first, padding at the end
-        return lstm_final_state(self.lstm, h, mask.sum(-1), packed=not h.is_cuda)
+        lengths = mask.sum(-1)
+        # Packing pays where most of the width is padding (collection: one block of mixed counts); over every
+        # column is faster for the update's groups of similar count (CPU, fwd + bwd: 275 vs 376 ms over a
+        # 4,000-row minibatch in groups of width 1-16) and on a GPU it reads nothing on the host.
+        packed = not h.is_cuda and bool(2 * lengths.sum() < lengths.numel() * h.shape[1])
+        return lstm_final_state(self.lstm, h, lengths, packed=packed)
 
 
 class D2MANet(IntruderPolicyNet):
