@@ -220,3 +220,26 @@ def test_checkpoint_in_worker_processes(checkpoint, tmp_path, capsys):
     assert sum(r["sampled"]["action_counts"].values()) == r["sampled"]["agent_steps"] > 0
     assert len((tmp_path / "w" / "episodes.csv").read_text().splitlines()) == 1 + 5
     check_against_episodes_csv(r, tmp_path / "w")  # the two workers' episodes, gathered
+
+
+def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog):
+    import io
+    import logging
+
+    from atc_torchrl.evaluation import rollout
+    from atc_torchrl.evaluation.rollout import ConstantPolicy, play
+    from atc_torchrl.experiments.evals import _Captured
+
+    monkeypatch.setattr(rollout, "PROGRESS_S", 0.0)
+    env = make_env("A", num_envs=2, aircraft=3, compile=False)
+    with caplog.at_level(logging.INFO, logger="atc_torchrl"):
+        play(env, ConstantPolicy(), 2, progress=False, desc="eval greedy")
+    lines = [r.getMessage() for r in caplog.records if "eval greedy:" in r.getMessage()]
+    assert lines and all(" / 2 episodes, " in line for line in lines)
+    # in the experiments, the evaluation CLI's stderr is captured; its progress lines go on, named
+    shown = io.StringIO()
+    captured = _Captured("d2mav_a_A_s0_referee", shown)
+    captured.write("[11:08:11] eval greedy: 40 / 200 episodes, 61 s\n")
+    captured.write("[11:08:11] evaluation over 200 fresh episodes\n")
+    assert shown.getvalue() == "[11:08:11] eval d2mav_a_A_s0_referee: eval greedy: 40 / 200 episodes, 61 s\n"
+    assert "evaluation over" in captured.getvalue()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 
 import torch
@@ -9,6 +10,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm import tqdm
 
+log = logging.getLogger("atc_torchrl")
+PROGRESS_S = 60.0  # without a progress bar: a line every PROGRESS_S seconds (long BlueSky evaluations)
 
 
 class ConstantPolicy(TensorDictModuleBase):
@@ -29,6 +32,7 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     """Run until `episodes` episodes have finished; episodes are ordered by the step they end at, ties by
     environment index (the paper's convention for rolling scores). Returns per-episode stats as lists,
     the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
+    progress=False: no bar, a log line every PROGRESS_S seconds instead.
     """
     td = env.reset()
     # Every environment contributes the same number of episodes: keeping simply the first N to finish
@@ -39,6 +43,7 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     done_stats = {k: [] for k in keys}
     actions = torch.zeros(3, dtype=torch.long)
     agent_steps, t0 = 0, time.perf_counter()
+    shown = t0
     bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0, position=position)
     while len(done_stats["score"]) < episodes:  # (quota x envs >= episodes; the extra are cut below)
         td = policy(td)
@@ -54,6 +59,10 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
             for k in keys:
                 done_stats[k] += stats.get(k).tolist()
             bar.update(int(done.sum()))
+        if not progress and time.perf_counter() - shown >= PROGRESS_S:
+            shown = time.perf_counter()
+            log.info("%s: %d / %d episodes, %.0f s", desc, min(len(done_stats["score"]), episodes), episodes,
+                     shown - t0)
     bar.close()
     wall = time.perf_counter() - t0
     return {

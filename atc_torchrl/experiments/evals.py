@@ -102,13 +102,29 @@ def eval_result(out: Path, ev: Eval) -> dict | None:
     return load_result(d / "result.json")
 
 
+class _Captured(io.StringIO):
+    """The CLI's stderr, kept for its error lines; its progress lines (" / N episodes, ") go on to `stream`,
+    named by the evaluation."""
+
+    def __init__(self, label: str, stream):
+        super().__init__()
+        self.label, self.stream = label, stream
+
+    def write(self, text: str) -> int:
+        if " episodes, " in text and " / " in text:
+            self.stream.write(text.replace("] ", f"] eval {self.label}: ", 1))
+            self.stream.flush()
+        return super().write(text)
+
+
 def _evaluate(ev: Eval, out: str) -> Outcome:
-    """Run the evaluation CLI on ev.argv (its table and result line captured), record args.json."""
+    """Run the evaluation CLI on ev.argv (its table and result line captured, its progress lines shown),
+    record args.json."""
     from atc_torchrl.evaluation.cli import main
 
     d = eval_dir(Path(out), ev.label)
-    buf = io.StringIO()
     stderr = sys.stderr
+    buf = _Captured(ev.label, stderr)
     try:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(buf):
             code = main([*ev.argv, f"out={d}", "progress=false"])
