@@ -51,6 +51,8 @@ def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: i
         return Collector(
             env, policy, frames_per_batch=envs_per_worker * steps, total_frames=-1, auto_register_policy_transforms=False,
             track_traj_ids=False,  # unused here; its per-step "any trajectory ended?" is a host read on a GPU
+            # a GPU: policy, env and the batch stay there (the CPU default casts nothing, as before)
+            **({"device": torch.device(device)} if torch.device(device).type != "cpu" else {}),
         ), env
     makers = [EnvMaker(env_cfg, envs_per_worker, seed, worker=w) for w in range(workers)]
     if backend == "ray":
