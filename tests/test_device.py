@@ -103,6 +103,12 @@ def test_sync_free_env_plays_the_same_episodes_as_the_compacted_path():
     _assert_same(nxt_f, check.observe(), keys=KEYS[:4])  # the restarted episodes observed as the CPU path would
 
 
+def test_sync_free_env_meets_its_specs():
+    from torchrl.envs.utils import check_env_specs
+
+    check_env_specs(make_env(num_envs=4, seed=0, **CROSS, sync_free=True), seed=0)
+
+
 def test_sync_free_policy_pass_matches_the_compacted_one():
     env = make_env(num_envs=8, seed=1, **CROSS)
     td = env.reset()
