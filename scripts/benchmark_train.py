@@ -7,7 +7,8 @@ Runs train() (atc_torchrl/training/trainer.py) on the composed Hydra config (con
 iterations, timing collection, GAE and the PPO update of every iteration (the first `--warmup` iterations,
 which include torch.compile and allocator warm-up, are left out of the rates). Then:
 
-- measures this machine's matrix-multiply rate: torch.mm of 2048 x 2048 matrices, fp32 and bf16, best of
+- measures this machine's matrix-multiply rate: torch.mm of 2048 x 2048 matrices (8192 on a GPU, with
+  device=cuda: the run's device), fp32 and bf16, best of
   a few repetitions, on the same thread count as the learner;
 - counts the network's FLOPs (2 per multiply-add) per forward pass of one agent-step for D2MAV-A: the
   ownship and intruder encoders, the bilinear attention scores and context over the K intruders, W2, the
@@ -41,14 +42,23 @@ from atc_torchrl.utils.report import emit_result, setup_logging  # noqa: E402
 
 
 # ----- machine ---------------------------------------------------------------------------------------------
-def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> float:
-    """Best GFLOP/s of torch.mm(n x n, n x n) over `reps` runs after one warm-up."""
-    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+def sync(device: torch.device):
+    """Wait for the device's queued work (a GPU's kernels run after the call returns)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 5, device=torch.device("cpu")) -> float:
+    """Best GFLOP/s of torch.mm(n x n, n x n) on `device` over `reps` runs after one warm-up."""
+    n = n * 4 if device.type == "cuda" else n  # a GPU needs larger products to reach its rate
+    a, b = torch.randn(n, n, device=device).to(dtype), torch.randn(n, n, device=device).to(dtype)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(reps):
+        sync(device)
         t0 = time.perf_counter()
         torch.mm(a, b)
+        sync(device)
         best = min(best, time.perf_counter() - t0)
     return 2 * n**3 / best / 1e9
 
@@ -117,9 +127,11 @@ class Probe:
 
     def on_phase_start(self, trainer, phase):
         self.trainer = trainer
+        sync(trainer.device)  # on a GPU, each phase's time is its own work, not the queue of the one before
         self.t0[phase] = time.perf_counter()
 
     def on_phase_end(self, trainer, phase, value):
+        sync(trainer.device)
         dt = time.perf_counter() - self.t0[phase]
         if phase == "collect":
             batch = value
@@ -193,11 +205,19 @@ def main():
         sys.exit(2)
     load0 = loadavg()
     torch.set_num_threads(int(cfg["threads"]))
-    log.info("matmul rate, %d threads (2048^3 torch.mm, best of 5) ...", torch.get_num_threads())
-    peak = {"fp32": matmul_rate(torch.float32)}
-    bf16 = use_bf16(cfg["algo"]["bf16"])
-    if native_bf16() or bf16:
-        peak["bf16"] = matmul_rate(torch.bfloat16)
+    from atc_torchrl.config import require_device
+
+    try:
+        device = require_device(cfg["device"])
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{torch.get_num_threads()} threads"
+    log.info("matmul rate, %s (torch.mm, best of 5) ...", where)
+    peak = {"fp32": matmul_rate(torch.float32, device=device)}
+    bf16 = use_bf16(cfg["algo"]["bf16"], device.type)
+    if device.type == "cuda" or native_bf16() or bf16:
+        peak["bf16"] = matmul_rate(torch.bfloat16, device=device)
         log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])
     else:  # emulated bf16 runs at ~2 GFLOP/s: timing it would take minutes and say nothing useful
         log.info("  fp32 %.1f GFLOP/s; this CPU has no native bf16 (no AMX / AVX512-BF16): bf16 not timed",
@@ -229,7 +249,7 @@ def main():
         "hidden_dim": model.get("hidden_dim"), "aircraft": cfg["env"]["aircraft"], "workers": a.workers,
         "parallel_episodes": cfg["collector"]["parallel_episodes"], "steps": cfg["collector"]["steps"],
         "epochs": cfg["algo"]["epochs"], "minibatch_size": cfg["algo"]["minibatch_size"], "bf16": bf16,
-        "threads": int(cfg["threads"]), "iterations": len(probe.iters), "measured_iterations": len(its),
+        "threads": int(cfg["threads"]), "device": str(device), "iterations": len(probe.iters), "measured_iterations": len(its),
         "agent_steps_per_s": round(sums["agent_steps"] / wall),
         # episode-equivalents: env steps per second over the mean episode length (as the training loop logs)
         "episodes_per_s": round(sums["frames"] / wall / mean_ep_steps, 3) if mean_ep_steps else None,
@@ -301,7 +321,7 @@ def table(r: dict):
         f"  collect {r['collect_agent_steps_per_s']} agent-steps/s; update {r['update_agent_steps_per_s']} "
         f"agent-step-epochs/s; real intruders mean {r['real_intruders_mean']} max {r['real_intruders_max']} "
         f"(K cap {r['k_cap']})",
-        f"  matmul 2048^3: fp32 {r['matmul_gflops']['fp32']} GFLOP/s, bf16 "
+        f"  matmul ({r['device']}): fp32 {r['matmul_gflops']['fp32']} GFLOP/s, bf16 "
         f"{r['matmul_gflops'].get('bf16', 'not timed (no native bf16)')} GFLOP/s",
     ]
     if "achieved_gflops" in r:
