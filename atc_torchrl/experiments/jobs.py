@@ -26,6 +26,7 @@ log = logging.getLogger("atc_torchrl")
 
 CONF = Path(atc_torchrl.__file__).resolve().parents[1] / "conf"  # the repository's Hydra configs (train.py's)
 PROGRESS_S = 60.0  # seconds between a running job's progress lines
+SLOW_VARIANTS = ("d2mav", "d2mav_time")  # run last (run_jobs)
 
 
 @dataclass(frozen=True)
@@ -174,6 +175,9 @@ def run_jobs(opts: Options, jobs: list[Job]) -> dict[str, bool]:
         else:
             todo.append(job)
     if todo:
+        # The LSTM variants train ~4x slower than the others (their update): the others first, so that a
+        # session that ends early has finished as many jobs as it could (the tables keep the paper's order).
+        todo.sort(key=lambda j: j.variant in SLOW_VARIANTS)
         if opts.jobs > 1:
             os.environ["TQDM_DISABLE"] = "1"  # the workers' progress is the jobs' periodic lines
         ok.update(execute(todo, opts.jobs, lambda j: (_train, (j, str(opts.out))), lambda j: j.after, ok))
