@@ -77,3 +77,20 @@ def test_sigterm_lets_every_running_job_save_and_starts_no_queued_one(tmp_path):
 def test_errors_survive_the_trip_from_a_worker(exc):
     back = pickle.loads(pickle.dumps(exc))
     assert type(back) is type(exc) and str(back) == str(exc) and getattr(back, "signum", None) == getattr(exc, "signum", None)
+
+
+def test_a_stop_signal_mid_step_is_not_a_simulator_failure(monkeypatch):
+    """The experiments' SIGTERM handler raises Interrupted wherever the main thread is, e.g. inside a BlueSky
+    step of an evaluation: it must stop the command, not be reported as a failed episode (and go on)."""
+    from atc_torchrl.envs import make_env
+
+    env = make_env(num_envs=2, aircraft=3, compile=False)
+    td = env.reset()
+    td.set(("agents", "action"), td.get(("agents", "mask")).long())
+
+    def stopped(_):
+        raise errors.Interrupted(signal.SIGTERM, "terminated")
+
+    monkeypatch.setattr(env, "_step_episodes", stopped)
+    with pytest.raises(errors.Interrupted):
+        env.step(td)

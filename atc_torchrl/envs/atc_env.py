@@ -24,7 +24,7 @@ from atc_torchrl.envs.observation import encode, encode_compact, qualify
 from atc_torchrl.envs.separation import (FAR, WIDTHS, active_width, closest_approach, separation_compact,
                                          separation_reward)
 from atc_torchrl.envs.simulators import make_simulator
-from atc_torchrl.errors import ConfigError, SimulatorError, report_failure
+from atc_torchrl.errors import ConfigError, Interrupted, SimulatorError, report_failure
 from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import make_dynamics
 from atc_torchrl.sim.scenario import arrival_gap_steps, draw_arrivals
@@ -266,7 +266,7 @@ class ATCEnv(EnvBase):
         """A failure inside the scenario or the simulator becomes one SimulatorError naming the episode."""
         try:
             return fn(tensordict)
-        except ConfigError:
+        except (ConfigError, Interrupted):  # bad input, or a stop signal raised mid-step: not a simulator failure
             raise
         except Exception as exc:
             raise self._failure(exc) from exc

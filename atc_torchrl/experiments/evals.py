@@ -132,6 +132,8 @@ def _evaluate(ev: Eval, out: str) -> Outcome:
         for h in logging.getLogger("atc_torchrl").handlers:  # the CLI binds its log to the stderr of the call
             if getattr(h, "stream", None) is buf:
                 h.stream = stderr
+    if code == 130:  # the CLI turned a Ctrl-C into its exit code: the command stops too, as in training
+        raise KeyboardInterrupt
     errors = [line for line in buf.getvalue().splitlines() if line.startswith("error:")]
     result = load_result(d / "result.json")
     if code != 0 or errors or result is None:
