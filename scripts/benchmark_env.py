@@ -27,6 +27,7 @@ import torch
 
 from atc_torchrl import make_env
 from atc_torchrl.models import RandomPolicy
+from atc_torchrl.utils.hardware import synchronize
 from atc_torchrl.utils.report import emit_result, setup_logging
 
 TARGETS = {30: 250_000, 1024: 1_000_000}  # agent-steps/s asked for (issue "Training at the machine's limit")
@@ -56,11 +57,6 @@ class DevicePolicy:
         return td
 
 
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def whole_episodes(env, policy, episodes: int) -> dict:
     """From a fresh reset until `episodes` episodes have finished; the timed loop is policy + step only."""
     td = env.reset()
@@ -70,7 +66,7 @@ def whole_episodes(env, policy, episodes: int) -> dict:
     finished = torch.zeros((), dtype=torch.long, device=dev)
     steps = 0
     load = os.getloadavg()[0]
-    _sync(dev)
+    synchronize(dev)
     t0, c0 = time.perf_counter(), time.process_time()
     while steps % every or int(finished) < episodes:
         td = policy(td)
@@ -78,7 +74,7 @@ def whole_episodes(env, policy, episodes: int) -> dict:
         out, td = env.step_and_maybe_reset(td)
         finished += out.get(("next", "done")).sum()
         steps += 1
-    _sync(dev)
+    synchronize(dev)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     agent_steps, finished = int(agent_steps), int(finished)
     return {"agent_steps": agent_steps, "steps": steps, "episodes": finished, "wall_s": wall, "cpu_s": cpu,

@@ -37,17 +37,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing too
 
-from atc_torchrl.utils.hardware import native_bf16, use_bf16  # noqa: E402
+from atc_torchrl.utils.hardware import native_bf16, synchronize, use_bf16  # noqa: E402
 from atc_torchrl.utils.report import emit_result, setup_logging  # noqa: E402
 
 
 # ----- machine ---------------------------------------------------------------------------------------------
-def sync(device: torch.device):
-    """Wait for the device's queued work (a GPU's kernels run after the call returns)."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 5, device=torch.device("cpu")) -> float:
     """Best GFLOP/s of torch.mm(n x n, n x n) on `device` over `reps` runs after one warm-up."""
     n = n * 4 if device.type == "cuda" else n  # a GPU needs larger products to reach its rate
@@ -55,10 +49,10 @@ def matmul_rate(dtype: torch.dtype, n: int = 2048, reps: int = 5, device=torch.d
     torch.mm(a, b)
     best = float("inf")
     for _ in range(reps):
-        sync(device)
+        synchronize(device)
         t0 = time.perf_counter()
         torch.mm(a, b)
-        sync(device)
+        synchronize(device)
         best = min(best, time.perf_counter() - t0)
     return 2 * n**3 / best / 1e9
 
@@ -127,11 +121,11 @@ class Probe:
 
     def on_phase_start(self, trainer, phase):
         self.trainer = trainer
-        sync(trainer.device)  # on a GPU, each phase's time is its own work, not the queue of the one before
+        synchronize(trainer.device)  # on a GPU, each phase's time is its own work, not the queue of the one before
         self.t0[phase] = time.perf_counter()
 
     def on_phase_end(self, trainer, phase, value):
-        sync(trainer.device)
+        synchronize(trainer.device)
         dt = time.perf_counter() - self.t0[phase]
         if phase == "collect":
             batch = value

@@ -333,8 +333,7 @@ class ATCEnv(EnvBase):
         o = _flags_in(self._observe_fn({k: fresh.get(k) for k in STATE_KEYS}, not_done, not_done, reset,
                                        self._fresh_width), OBS_FLAGS)
         self.state.set("intruder_overflow", torch.where(reset, o["overflow"], self.state.get("intruder_overflow")))
-        sim_stats = {k: v.to(self.device) for k, v in self.sim.stats().items()}
-        self._obs = self._obs.apply(where, self._tds(o, sim_stats, e)[0])
+        self._obs = self._obs.apply(where, self._tds(o, self._sim_stats(), e)[0])
         self._obs_of = self._fingerprint()
         self._over_env = torch.where(reset, o["over_env"], self._over_env)
         return self._obs
@@ -357,8 +356,7 @@ class ATCEnv(EnvBase):
             return None
         if closest:
             o["intruders"], o["intruder_maskf"] = self._closest_some_fn(sub)
-        sim_stats = {k: v.to(self.device)[idx] for k, v in self.sim.stats().items()}
-        new_obs = self._tds(o, sim_stats, n)[0]
+        new_obs = self._tds(o, self._sim_stats(idx), n)[0]
         overflow = self.state.get("intruder_overflow").clone()
         overflow[idx] = o["overflow"]
         self.state.set("intruder_overflow", overflow)
@@ -528,8 +526,12 @@ class ATCEnv(EnvBase):
         elif closest := bool(o["any_over"]):
             o["intruders"], o["intruder_maskf"] = self._closest_fn({k: self.state.get(k) for k in STATE_KEYS})
         self._selection = closest, o["over_env"]  # how this observation selected its intruders
-        sim_stats = {k: v.to(self.device) for k, v in self.sim.stats().items()}
-        return self._tds(o, sim_stats, self.num_envs, reward)
+        return self._tds(o, self._sim_stats(), self.num_envs, reward)
+
+    def _sim_stats(self, idx=None) -> dict:
+        """The simulator's own per-episode statistics on the env's device (rows `idx`, or all)."""
+        stats = {k: v.to(self.device) for k, v in self.sim.stats().items()}
+        return stats if idx is None else {k: v[idx] for k, v in stats.items()}
 
     def _tds(self, o: dict, sim_stats: dict, n: int, reward=None):
         """The observation [n] (and the step output, with the reward) as TensorDicts of the spec's structure."""

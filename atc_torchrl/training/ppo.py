@@ -111,10 +111,10 @@ def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torc
     skipped_before = guard.skipped
     params = [p for g in optim.param_groups for p in g["params"]]
     lr = optim.param_groups[0]["lr"]
-    dev = flat.device.type if flat.device is not None else "cpu"
-    autocast = torch.autocast(dev, dtype=torch.bfloat16, enabled=use_bf16(algo.bf16, dev))
+    device = flat.device or torch.device("cpu")
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16(algo.bf16, device.type))
     for _ in range(algo.epochs):
-        perm = torch.randperm(n, generator=generator).to(flat.device or "cpu")  # the CPU stream, on the data's device
+        perm = torch.randperm(n, generator=generator).to(device)  # the CPU stream, on the data's device
         for idx in perm.split(algo.minibatch_size):
             if idx.numel() < 2:
                 continue

@@ -17,6 +17,16 @@ def native_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
+def synchronize(device) -> None:
+    """Wait for the device's queued work (a GPU runs its kernels after the call that queued them returns):
+    before reading a clock in a benchmark. Nothing to wait for on the CPU."""
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def use_bf16(setting, device_type: str = "cpu") -> bool:
     """algo.bf16: true / false, or "auto" = where the device has native bf16 (this CPU, or a CUDA GPU that
     supports it)."""
