@@ -243,3 +243,60 @@ def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog)
     captured.write("[11:08:11] evaluation over 200 fresh episodes\n")
     assert shown.getvalue() == "[11:08:11] eval d2mav_a_A_s0_referee: eval greedy: 40 / 200 episodes, 61 s\n"
     assert "evaluation over" in captured.getvalue()
+
+
+def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(checkpoint, tmp_path, capsys,
+                                                                              monkeypatch, caplog):
+    """num_envs=1 (as BlueSky plays) saves the episodes after each one: stopped in its second mode, the same
+    command goes on and gives the same episodes, actions and statistics as a run never stopped; a partial
+    file of another evaluation or an unreadable one starts over; nothing partial is left after a result."""
+    import logging
+
+    from atc_torchrl.evaluation import partial as partial_mod
+
+    base = [f"checkpoint={checkpoint}", "episodes=4", "num_envs=1", "seed=11", "progress=false", *SHORT]
+    rc, full, err = _run([*base, f"out={tmp_path / 'full'}"], capsys)
+    assert rc == 0, err
+    assert not list((tmp_path / "full").glob("partial_*"))
+
+    save = partial_mod.PartialEvaluation.save
+
+    def stop_in_sampled(self, stats, *args):
+        save(self, stats, *args)
+        if self.fingerprint["mode"] == "sampled" and len(stats["score"]) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", stop_in_sampled)
+    out = tmp_path / "stopped"
+    rc, _, err = _run([*base, f"out={out}"], capsys)
+    assert rc == 130 and "rerun the same command" in err
+    assert not (out / "result.json").exists()
+    assert {f.name for f in out.glob("partial_*")} == {"partial_greedy.pt", "partial_sampled.pt"}
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
+    with caplog.at_level(logging.INFO, logger="atc_torchrl"):
+        rc, resumed, err = _run([*base, f"out={out}"], capsys)
+    assert rc == 0, err
+    assert [r.getMessage() for r in caplog.records if "resuming" in r.getMessage()] == [
+        f"resuming the evaluation after 4 episodes ({out / 'partial_greedy.pt'})",
+        f"resuming the evaluation after 2 episodes ({out / 'partial_sampled.pt'})"]
+    assert (out / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
+    for m in ("greedy", "sampled"):
+        for k in ("score_mean", "score_std", "los_pairs_per_episode", "action_counts", "agent_steps",
+                  "speed_changes_per_episode"):
+            assert resumed[m][k] == full[m][k], (m, k)
+    assert not list(out.glob("partial_*"))
+
+    # another evaluation's partial file (seed 12 here), or an unreadable one: starts over, same numbers
+    other = tmp_path / "other"
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", stop_in_sampled)
+    assert _run([*base[:3], "seed=12", *base[4:], f"out={other}"], capsys)[0] == 130
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
+    (other / "partial_greedy.pt").write_bytes(b"not a torch file")
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="atc_torchrl"):
+        rc, again, err = _run([*base, f"out={other}"], capsys)
+    assert rc == 0, err
+    msgs = [r.getMessage() for r in caplog.records]
+    assert any("unreadable" in m and "partial_greedy.pt" in m for m in msgs)
+    assert any("of another evaluation" in m and "partial_sampled.pt" in m for m in msgs)
+    assert (other / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()

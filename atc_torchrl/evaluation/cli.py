@@ -81,6 +81,7 @@ class EvalConfig:
     threads: int = 1  # torch threads (evaluation batches are small; extra threads slow a loaded machine down)
     device: str = "cpu"
     progress: bool = True  # a progress bar on stderr
+    resume: bool = True  # one episode at a time (BlueSky): go on from a stopped evaluation's out/partial_*.pt
     env: EnvConfig = field(default_factory=EnvConfig)  # only the fields given as env.FIELD=... apply
 
     def __post_init__(self):
@@ -133,6 +134,7 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     """Build the policy and environment, play each mode, report. Returns the result dict (already emitted)."""
     from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
     from atc_torchrl.evaluation.evaluate import evaluate_policy, mode_policy
+    from atc_torchrl.evaluation.partial import file_digest
     from atc_torchrl.evaluation.rollout import ConstantPolicy
     from atc_torchrl.models import RandomPolicy, RulesPolicy
     from atc_torchrl.utils.report import emit_result
@@ -182,10 +184,14 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
              what["checkpoint"] or f"the {what['policy']} policy", env.case, env.aircraft, opts.episodes,
              " and ".join(modes) + (", the same episodes" if len(modes) > 1 else ""), seed)
     summaries, raws = {}, {}
+    identity = {"policy": what["policy"], "model": what["model"], "seed": seed,
+                "checkpoint_sha256": file_digest(opts.checkpoint) if opts.checkpoint else None}
+    partials = {m: out / f"partial_{m}.pt" for m in modes}  # written only by one-episode-stream evaluations
     for m in modes:
+        resume = (partials[m], {**identity, "mode": m}) if opts.resume else None
         summaries[m], raws[m] = evaluate_policy(policies[m], env, opts.episodes, opts.num_envs, seed,
                                                 device=opts.device, progress=opts.progress, workers=opts.workers,
-                                                desc=f"eval {m}" if m != "scripted" else "eval")
+                                                desc=f"eval {m}" if m != "scripted" else "eval", resume=resume)
     first = summaries[modes[0]]
     write_episodes(out / "episodes.csv", raws, first["episodes"])
     result = {**what, "case": env.case, "aircraft": env.aircraft, "seed": seed, "modes": modes,
@@ -194,7 +200,11 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     if opts.export_scn:  # the first mode's policy: greedy when both are played
         result["scenario"] = {"mode": modes[0], **export_scenario(policies[modes[0]], env, opts, seed, what)}
     print_table(result)
-    return emit_result(result, out)
+    result = emit_result(result, out)
+    for path in partials.values():  # the result is written: the episodes saved on the way are in it
+        for f in out.glob(path.name + "*"):
+            f.unlink()
+    return result
 
 
 def _make_dir(path: Path):
@@ -341,7 +351,8 @@ def run_command(argv: list[str], doc: str, schema, where: str, compose_fn, task,
         sys.stderr.write(f"error: {exc}\n")
         return 2
     except KeyboardInterrupt:
-        sys.stderr.write("interrupted\n")
+        sys.stderr.write("interrupted: rerun the same command to go on (an evaluation of one episode at a time, "
+                         "BlueSky's, resumes after its last finished episode)\n")
         return 130
     return 0
 

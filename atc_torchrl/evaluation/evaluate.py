@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 import torch
 
@@ -24,9 +25,11 @@ MODES = ("greedy", "sampled")  # how a trained network acts: argmax of its logit
 
 # ----- the evaluation ----------------------------------------------------------------------------------------
 def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shard: int, device, progress,
-                stream: str = "eval", desc: str = "eval"):
-    """One process's share of an evaluation: shard 0 is the single-process evaluation's episode stream."""
+                stream: str = "eval", desc: str = "eval", resume=None):
+    """One process's share of an evaluation: shard 0 is the single-process evaluation's episode stream.
+    resume: (file, identity) -> this shard's episodes are saved to and resumed from <file>[.<shard>]."""
     from atc_torchrl import make_env
+    from atc_torchrl.evaluation.partial import PartialEvaluation
     from atc_torchrl.evaluation.rollout import play
     from atc_torchrl.utils.seeding import derive_seed
 
@@ -38,10 +41,16 @@ def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shar
     env_seed = derive_seed(seed, stream if shard == 0 else f"{stream}/{shard}")
     env = make_env(num_envs=num_envs, seed=env_seed, device=device, **cfg)
     desc, position = (desc, None) if shard == 0 else (f"{desc} worker {shard}", shard - 1)  # a bar each
-    return play(env, policy, episodes, progress=progress, desc=desc, position=position), env_seed
+    partial = None
+    if resume is not None and num_envs == 1:
+        path, identity = resume
+        path = Path(path) if shard == 0 else Path(f"{path}.{shard}")
+        partial = PartialEvaluation(path, {**identity, "env": cfg, "episodes": episodes, "env_seed": env_seed,
+                                           "stream": stream, "shard": shard}, env, policy)
+    return play(env, policy, episodes, progress=progress, desc=desc, position=position, partial=partial), env_seed
 
 
-def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress, stream, desc):
+def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress, stream, desc, resume):
     """`workers` spawned processes (BlueSky is one simulator per process), the episodes split evenly."""
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -49,7 +58,8 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progre
     sizes = [episodes // workers + (w < episodes % workers) for w in range(workers)]
     t0 = time.perf_counter()
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, progress, stream, desc)
+        futures = [pool.submit(_play_shard, policy, cfg, n, num_envs, seed, w + 1, device, progress, stream, desc,
+                               resume)
                    for w, n in enumerate(sizes) if n]
         parts = []
         for f in futures:
@@ -58,18 +68,20 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progre
     raw = {k: sum((p[k] for p in parts), []) for k, v in parts[0].items() if isinstance(v, list) and k != "actions"}
     raw["actions"] = [sum(p["actions"][i] for p in parts) for i in range(3)]
     raw["agent_steps"] = sum(p["agent_steps"] for p in parts)
-    raw["wall_s"] = time.perf_counter() - t0
+    raw["wall_s"] = max(time.perf_counter() - t0, *(p["wall_s"] for p in parts))  # resumed shards: their own
     return raw
 
 
 def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: int, device="cpu",
                     progress: bool = True, workers: int = 1, stream: str = "eval",
-                    desc: str | None = None) -> tuple[dict, dict]:
+                    desc: str | None = None, resume=None) -> tuple[dict, dict]:
     """Play `episodes` fresh episodes (env seed derive_seed(seed, stream)) -> (summary, raw play() result).
 
     Usable from training code too: pass any torchrl policy and the env config (EnvConfig or dict). workers > 1
     spreads the episodes over that many processes (their seed streams "<stream>/1", "<stream>/2", ...).
-    `desc` names the progress bar (default: the stream)."""
+    `desc` names the progress bar (default: the stream). resume = (file, identity): an evaluation of one
+    episode stream per process (BlueSky's) saves its episodes to `file` (worker w: `file`.w) after each one
+    and goes on from there when started again with the same identity (evaluation/partial.py)."""
     from atc_torchrl.evaluation.rollout import summarize
 
     cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
@@ -77,10 +89,11 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     num_envs = 1 if simulator == "bluesky" else min(num_envs, episodes)  # BlueSky: one episode per process
     desc = desc or stream
     if workers > 1:
-        raw = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress, stream, desc)
+        raw = _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progress, stream, desc, resume)
         env_seed = None
     else:
-        raw, env_seed = _play_shard(policy, cfg, episodes, num_envs, seed, 0, device, progress, stream, desc)
+        raw, env_seed = _play_shard(policy, cfg, episodes, num_envs, seed, 0, device, progress, stream, desc,
+                                    resume)
     summary = summarize(raw)
     n = max(len(raw["score"]), 1)
     aircraft = sum(raw["aircraft"]) or 1

@@ -28,28 +28,35 @@ class ConstantPolicy(TensorDictModuleBase):
 
 
 @torch.no_grad()
-def play(env, policy, episodes: int, progress: bool = True, desc: str = "episodes", position=None) -> dict:
+def play(env, policy, episodes: int, progress: bool = True, desc: str = "episodes", position=None,
+         partial=None) -> dict:
     """Run until `episodes` episodes have finished; episodes are ordered by the step they end at, ties by
     environment index (the paper's convention for rolling scores). Returns per-episode stats as lists,
     the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
-    progress=False: no bar, a log line every PROGRESS_S seconds instead.
+    progress=False: no bar, a log line every PROGRESS_S seconds instead. partial: a PartialEvaluation
+    (evaluation/partial.py; one episode stream only) saved after every finished episode and resumed from.
     """
+    if partial is not None and env.batch_size[0] != 1:
+        raise ValueError("a resumable evaluation plays one episode stream (num_envs=1)")
+    saved = partial.load() if partial is not None else None  # restores the generators first: the same episodes
     td = env.reset()
     # Every environment contributes the same number of episodes: keeping simply the first N to finish
     # would favour short episodes in the last round.
     quota = -(-episodes // env.batch_size[0])
-    taken = torch.zeros(env.batch_size[0], dtype=torch.long)
     keys = list(td.get("stats").keys())  # STAT_KEYS, and the BlueSky backend's referee counts
-    done_stats = {k: [] for k in keys}
-    actions = torch.zeros(3, dtype=torch.long)
-    agent_steps, t0 = 0, time.perf_counter()
-    shown = t0
-    bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False, mininterval=1.0, position=position)
+    done_stats = {k: list(saved["stats"][k]) if saved else [] for k in keys}
+    taken = torch.full((env.batch_size[0],), len(done_stats["score"]), dtype=torch.long)
+    actions = torch.tensor(saved["actions"] if saved else [0, 0, 0], dtype=torch.long)
+    agent_steps, before = (saved["agent_steps"], saved["wall_s"]) if saved else (0, 0.0)
+    t0 = shown = time.perf_counter()
+    bar = tqdm(total=episodes, initial=len(done_stats["score"]), desc=desc, disable=not progress, leave=False,
+               mininterval=1.0, position=position)
     while len(done_stats["score"]) < episodes:  # (quota x envs >= episodes; the extra are cut below)
         td = policy(td)
         mask = td.get(("agents", "mask"))
         agent_steps += int(mask.sum())
         actions += torch.bincount(td.get(("agents", "action"))[mask].flatten().cpu(), minlength=3)
+        rng = env.rng.get_state() if partial is not None else None  # the draw of the episode after this one
         out, td = env.step_and_maybe_reset(td)
         done = out.get(("next", "done")).squeeze(-1).cpu()
         done &= taken < quota
@@ -59,12 +66,14 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
             for k in keys:
                 done_stats[k] += stats.get(k).tolist()
             bar.update(int(done.sum()))
+            if partial is not None:
+                partial.save(done_stats, actions, agent_steps, before + time.perf_counter() - t0, rng)
         if not progress and time.perf_counter() - shown >= PROGRESS_S:
             shown = time.perf_counter()
             log.info("%s: %d / %d episodes, %.0f s", desc, min(len(done_stats["score"]), episodes), episodes,
-                     shown - t0)
+                     before + shown - t0)
     bar.close()
-    wall = time.perf_counter() - t0
+    wall = before + time.perf_counter() - t0
     return {
         **{k: v[:episodes] for k, v in done_stats.items()},
         "actions": actions.tolist(),
