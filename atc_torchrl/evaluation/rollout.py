@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import time
 
 import torch
@@ -12,6 +13,7 @@ from tqdm import tqdm
 
 log = logging.getLogger("atc_torchrl")
 PROGRESS_S = 60.0  # without a progress bar: a line every PROGRESS_S seconds (long BlueSky evaluations)
+PROGRESS_LINE = re.compile(r": \d+ / \d+ episodes, \d+ s$")  # the end of those lines (experiments pass them on)
 
 
 class ConstantPolicy(TensorDictModuleBase):

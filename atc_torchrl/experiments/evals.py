@@ -103,15 +103,17 @@ def eval_result(out: Path, ev: Eval) -> dict | None:
 
 
 class _Captured(io.StringIO):
-    """The CLI's stderr, kept for its error lines; its progress lines (" / N episodes, ") go on to `stream`,
-    named by the evaluation."""
+    """The CLI's stderr, kept for its error lines; its progress lines (rollout.PROGRESS_LINE) go on to
+    `stream`, named by the evaluation."""
 
     def __init__(self, label: str, stream):
+        from atc_torchrl.evaluation.rollout import PROGRESS_LINE  # (torch: imported when evaluations run)
+
         super().__init__()
-        self.label, self.stream = label, stream
+        self.label, self.stream, self.progress_line = label, stream, PROGRESS_LINE
 
     def write(self, text: str) -> int:
-        if " episodes, " in text and " / " in text:
+        if self.progress_line.search(text.rstrip()):
             self.stream.write(text.replace("] ", f"] eval {self.label}: ", 1))
             self.stream.flush()
         return super().write(text)
