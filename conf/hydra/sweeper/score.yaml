@@ -6,3 +6,5 @@ direction: maximize
 study_name: atc-torchrl
 n_trials: 20
 n_jobs: 1
+sampler:
+  seed: 0  # the same trials when the sweep is run again (optuna TPE; hydra.sweeper.sampler.seed=null: fresh ones)
