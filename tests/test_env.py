@@ -236,6 +236,7 @@ def _check_accounting(env, td, before, after):
             assert int(stats["steps"]) == int(a["t"]) == end - start + 1
             assert int(stats["speed_changes"]) == int(changed[b, start : end + 1].sum())
             assert int(stats["los_pairs"]) == int(a["los_pairs"].sum())
+            assert int(stats["sector"]) == int(a["sector"])  # the episode's own sector (case D: one of three)
             assert int(before[b, start]["t"]) == 0
             # the slot order and the arrival steps are fixed for the whole episode
             for t in range(start, end + 1):

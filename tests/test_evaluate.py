@@ -300,3 +300,21 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     assert any("unreadable" in m and "partial_greedy.pt" in m for m in msgs)
     assert any("of another evaluation" in m and "partial_sampled.pt" in m for m in msgs)
     assert (other / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
+
+
+def test_a_mix_of_sectors_is_summarised_per_sector(tmp_path, capsys):
+    """Case D: result.json has each sector's episodes and score, which agree with episodes.csv's sector
+    column; the table has a row for them."""
+    rc, r, err = _run(["policy=random", "case=D", "aircraft=4", "episodes=12", "num_envs=6", "env.compile=false",
+                       *SHORT, f"out={tmp_path}", "progress=false"], capsys)
+    assert rc == 0, err
+    per = r["scripted"]["per_sector"]
+    assert list(per) == ["A", "B", "C"] and sum(v["episodes"] for v in per.values()) == 12
+    with open(tmp_path / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    for i, (name, v) in enumerate(per.items()):
+        mine = [int(row["score"]) for row in rows if int(row["sector"]) == i]
+        assert v["episodes"] == len(mine)
+        if mine:
+            assert v["score_mean"] == pytest.approx(np.mean(mine), abs=1e-4)
+    assert "score by sector" in err

@@ -571,3 +571,24 @@ def test_seed_streams_draw_different_traffic(no_side_effects, monkeypatch):
     # seed 0's worker 1 is not seed 1's worker 0 (nor seed 1's evaluation shard 0 seed 0's shard 1)
     assert not _same(train1, _train_traffic(1, 0))
     assert not _same(ev1, _eval_traffic(1, 0, monkeypatch)[0])
+
+
+def test_episode_tracker_per_sector_rolling_and_checkpoints_from_before_the_sector_stat():
+    """rolling_by_sector: each sector's mean over its own last `window` episodes; a tracker saved before the
+    sector statistic existed loads with sector -1 (unknown) for its episodes."""
+    rng = np.random.default_rng(5)
+    scores, sectors = rng.integers(20, 31, size=60).tolist(), rng.integers(0, 3, size=60).tolist()
+    tracker = EpisodeTracker(aircraft=30, window=7)
+    done = np.ones((60, 1), bool)
+    batch = _done_batch(done, {(i, 0): s for i, s in enumerate(scores)})
+    batch["next", "stats", "sector"] = torch.tensor(sectors)[:, None]
+    tracker.add(batch)
+    for i, got in enumerate(tracker.rolling_by_sector(4)):
+        mine = [s for s, sec in zip(scores, sectors) if sec == i][-7:]
+        assert (np.isnan(got) and not mine) or got == pytest.approx(np.mean(mine))
+    assert np.isnan(tracker.rolling_by_sector(4)[3])
+    old = tracker.state_dict()
+    del old["stats"]["sector"]
+    again = EpisodeTracker(aircraft=30, window=7)
+    again.load_state_dict(old)
+    assert again.stats["sector"] == [-1] * 60 and again.stats["score"] == scores

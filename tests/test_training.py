@@ -329,3 +329,15 @@ def _rolling_after_window(run_dir, window):
     """The rolling scores logged once `window` episodes were played (from the CSV scalars)."""
     episodes = dict(_csv(run_dir, "episodes"))
     return [v for step, v in _csv(run_dir, "score_rolling") if episodes[step] >= window]
+
+
+def test_a_mix_of_sectors_logs_each_sectors_rolling_score(tmp_path):
+    """Case D: score_rolling_A, _B, _C each iteration, each the mean of its own sector's recent episodes."""
+    result = train(config("env.case=D", "env.aircraft=3", "train.iterations=14"), tmp_path)
+    assert result["episodes"] > 0
+    tracker = load_checkpoint(tmp_path / "checkpoints" / "last.pt")["tracker"]["stats"]
+    for i, name in enumerate("ABC"):
+        rows = _csv(tmp_path, f"score_rolling_{name}")
+        assert [step for step, _ in rows] == list(range(1, 15))
+        mine = [s for s, sec in zip(tracker["score"].tolist(), tracker["sector"].tolist()) if sec == i]
+        assert (math.isnan(rows[-1][1]) and not mine) or rows[-1][1] == pytest.approx(sum(mine) / len(mine), abs=1e-4)

@@ -30,7 +30,8 @@ from atc_torchrl.sim.dynamics import make_dynamics
 from atc_torchrl.sim.scenario import arrival_gap_steps, draw_arrivals
 from atc_torchrl.utils.memory import retain_freed_memory
 
-STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps")
+STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps",
+             "sector")  # sector: the episode's sector, an index into the case's (case D: 0 A, 1 B, 2 C)
 STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entered", "left", "los", "success",
               "los_pairs", "speed_changes", "intruder_overflow")
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
@@ -501,7 +502,7 @@ class ATCEnv(EnvBase):
             done=episode_done.clone(), terminated=episode_done & ~truncated, truncated=truncated.clone(),
             score=st["success"].sum(-1), los_aircraft=st["los"].sum(-1), los_pairs=st["los_pairs"].sum((-1, -2)).long(),
             speed_changes=st["speed_changes"].clone(), aircraft=torch.full((n,), m, dtype=torch.long, device=s.device),
-            intruder_overflow=overflow.clone(), steps=st["t"].clone(),
+            intruder_overflow=overflow.clone(), steps=st["t"].clone(), sector=st["sector"].clone(),
             overflow=overflow, over_env=over.any(-1), any_over=over.any(),
         ))
 

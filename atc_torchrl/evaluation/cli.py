@@ -270,6 +270,9 @@ def print_table(r: dict):
         *([("", modes)] if modes != ["scripted"] else []),
         ("score", each(lambda x: f"{x['score_mean']:.3f} +- {x['score_std']:.3f}")),
         ("score median", each(lambda x: f"{x['score_median']:g}")),
+        *([("score by sector", each(lambda x: ", ".join(
+            f"{k} {v['score_mean']:.2f} ({v['episodes']})" for k, v in x["per_sector"].items() if v["episodes"])))]
+          if "per_sector" in s[0] else []),
         ("goal, no LOS", each(lambda x: f"{100 * x['score_fraction']:.1f}% of aircraft")),
         ("LOS / episode", each(lambda x: f"{x['los_aircraft_per_episode']:.3f} aircraft, "
                                          f"{x['los_pairs_per_episode']:.3f} pairs")),

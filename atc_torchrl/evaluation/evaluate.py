@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from atc_torchrl.airspace import resolve_case
+
 log = logging.getLogger("atc_torchrl")
 
 MODES = ("greedy", "sampled")  # how a trained network acts: argmax of its logits, or actions sampled from them
@@ -113,12 +115,24 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
         compile=cfg.get("compile", "auto") is True or (cfg.get("compile", "auto") == "auto" and num_envs >= 16),
         simulator=simulator,
     )
+    names = [sec.name for sec in resolve_case(cfg["case"])]
+    if len(names) > 1:  # a mix (case D): each sector's episodes on their own
+        summary["per_sector"] = {name: _sector_summary(raw, i) for i, name in enumerate(names)}
     if "bluesky_los_pairs" in raw:  # BlueSky's own conflict detection, 1 s checks with a los_nm zone
         summary.update(
             bluesky_cd_los_pairs_per_episode=round(sum(raw["bluesky_los_pairs"]) / n, 4),
             bluesky_cd_los_aircraft_per_episode=round(sum(raw["bluesky_los_aircraft"]) / n, 4),
         )
     return summary, raw
+
+
+def _sector_summary(raw: dict, sector: int) -> dict:
+    rows = [i for i, sec in enumerate(raw["sector"]) if sec == sector]
+    score = torch.tensor([raw["score"][i] for i in rows], dtype=torch.float64)
+    n = max(len(rows), 1)
+    return {"episodes": len(rows), "score_mean": round(score.mean().item(), 4) if rows else None,
+            "score_std": round(score.std().item(), 4) if len(rows) > 1 else 0.0,
+            "los_aircraft_per_episode": round(sum(raw["los_aircraft"][i] for i in rows) / n, 4)}
 
 
 def mode_policy(net: torch.nn.Module, mode: str, seed: int, stream: str = "eval"):

@@ -49,6 +49,14 @@ class EpisodeTracker:
         vals = self.stats[key][-self.window :]
         return sum(vals) / len(vals) if vals else float("nan")
 
+    def rolling_by_sector(self, sectors: int) -> list[float]:
+        """Each sector's rolling score: the mean of its own last `window` episodes (nan before any)."""
+        out = []
+        for i in range(sectors):
+            vals = [s for s, sec in zip(self.stats["score"], self.stats["sector"]) if sec == i][-self.window:]
+            out.append(sum(vals) / len(vals) if vals else float("nan"))
+        return out
+
     def recent(self, key: str, n: int) -> float:
         vals = self.stats[key][-n:] if n else []
         return sum(vals) / len(vals) if vals else float("nan")
@@ -65,5 +73,6 @@ class EpisodeTracker:
         }
 
     def load_state_dict(self, sd: dict):
-        self.stats = {k: sd["stats"][k].tolist() for k in STAT_KEYS}
+        n = len(sd["stats"]["score"])  # a key added since the checkpoint was written (sector): -1, unknown
+        self.stats = {k: sd["stats"][k].tolist() if k in sd["stats"] else [-1] * n for k in STAT_KEYS}
         self.converged_at = None if int(sd["converged_at"]) < 0 else int(sd["converged_at"])

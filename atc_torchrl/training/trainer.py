@@ -37,6 +37,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
+from atc_torchrl.airspace import resolve_case
 from atc_torchrl.checkpoint import (
     checkpoint_config, load_checkpoint, load_model_weights, save_checkpoint,
 )
@@ -129,6 +130,7 @@ class Trainer:
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=cfg.algo.lr)
         self.guard = FiniteGuard(cfg.algo.max_bad_steps)
         self.tracker = EpisodeTracker(cfg.env.aircraft, cfg.convergence.window)
+        self.sector_names = [sec.name for sec in resolve_case(cfg.env.case)]  # case D: A, B, C
         self.counters = {"iteration": 0, "frames": 0, "agent_steps": 0, "wall_s": 0.0, **NO_BEST}
         self.rule = "selection" if cfg.checkpoint.select_episodes else "training_window"  # how best.pt is chosen
         self.gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "minibatches"))
@@ -273,6 +275,9 @@ class Trainer:
             agent_steps_per_s=agent_steps / dt,
             episodes_per_s=(batch.numel() / dt) / max(1.0, t.mean_steps()),
         )
+        if len(self.sector_names) > 1:  # a mix (case D): each sector's own rolling score shows where it errs
+            metrics.update({f"score_rolling_{name}": v for name, v in
+                            zip(self.sector_names, t.rolling_by_sector(len(self.sector_names)))})
         if self._new:  # only iterations in which episodes ended have these
             metrics.update(score_mean=t.recent("score", self._new), los_per_episode=t.recent("los_aircraft", self._new))
         self.loggers.log_scalars(metrics, step=c["iteration"])  # non-finite values too: divergence must show
