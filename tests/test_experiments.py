@@ -183,3 +183,35 @@ def test_a_transfer_job_resumes_from_its_own_last_checkpoint(out, caplog):
     assert "d2mav_a_D_s0_fromC: failed" not in caplog.text
     after = json.loads((job / "result.json").read_text())
     assert after["iterations"] == before["iterations"] + 1 and after["job"] == before["job"]
+
+
+def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, caplog):
+    """--no-train: done jobs are evaluated and reported, the others shown as far as they are (in training:
+    episodes so far and rolling score, or not started), and none of them trains or gets a folder."""
+    runs = out / "runs"
+    result = runs / "d2mav_A_s0" / "result.json"
+    saved = result.read_text()
+    result.unlink()  # d2mav on A: stopped mid-way (its last.pt holds its episodes)
+    log = logging.getLogger("atc_torchrl")
+    log.addHandler(caplog.handler)
+    argv = ["--budget", "tiny", "--jobs", "1", "--cases", "A", "--variants", "d2mav_a,d2mav,d2ma", "--no-train",
+            "--out", str(out)]
+    try:
+        assert main(["performance", *argv]) == 0
+        assert main(["convergence", *argv]) == 0
+        scores = torch.load(runs / "d2mav_A_s0" / "checkpoints" / "last.pt", weights_only=True)["tracker"]["stats"]
+        n = len(scores["score"])
+        rolling = scores["score"][-3:].double().mean().item()  # the tiny budget's window: 3
+        pending = f"in training: {n:,} of 4 episodes (rolling {rolling:.2f})"
+        assert f"job d2mav_A_s0: {pending}; not trained (--no-train)" in caplog.text
+        assert "job d2ma_A_s0: not started; not trained (--no-train)" in caplog.text
+        assert not result.exists() and not (runs / "d2ma_A_s0").exists()
+        assert not list((out / "evals").glob("d2ma_A_s0*"))
+        perf = (out / "performance" / "performance.md").read_text()
+        assert f"| D2MAV s0: {pending} |" in perf and "| D2MA s0: not started |" in perf
+        assert "| D2MAV-A s0 |" in perf  # the done job, evaluated
+        conv = (out / "convergence" / "convergence.md").read_text()
+        assert f"| D2MAV s0 | {pending} | 80,398 |" in conv and "| D2MA s0 | not started |" in conv
+    finally:
+        log.removeHandler(caplog.handler)
+        result.write_text(saved)

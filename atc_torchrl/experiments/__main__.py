@@ -2,6 +2,7 @@
 
     python -m atc_torchrl.experiments NAME [--budget tiny|full] [--out DIR] [--jobs 2] [--cases A,B,C]
                                            [--variants d2mav_a,...] [--seeds 0,1] [--psi-baselines 0] [--mvp]
+                                           [--no-train]
     python -m atc_torchrl.experiments list [--budget ...] [--out DIR]      # each experiment, its budget, its progress
     python -m atc_torchrl.experiments ship RUN_DIR_OR_CHECKPOINT policies/NAME.pt [--weights last|best]
 
@@ -45,6 +46,8 @@ def _parser() -> Parser:
                    help="speed-change penalty of the baselines (the paper's: 0, none)")
     p.add_argument("--mvp", action="store_true", help="performance: also fly BlueSky's MVP (speed only)")
     p.add_argument("--weights", choices=("last", "best"), default="last", help="ship: which checkpoint of a run")
+    p.add_argument("--no-train", action="store_true",
+                   help="train nothing: evaluate and report the jobs that are done (the others: how far they are)")
     return p
 
 
@@ -75,7 +78,7 @@ def options(args, p: Parser) -> Options:
             f"--variants {','.join(variants)}", f"--seeds {','.join(map(str, seeds))}"]
     argv += [f"--psi-baselines {args.psi_baselines:g}"] * (args.psi_baselines != 0) + ["--mvp"] * args.mvp
     return Options(BUDGETS[args.budget], out, args.jobs, cases, variants, seeds, args.psi_baselines, args.mvp,
-                   tuple(argv))
+                   not args.no_train, tuple(argv))
 
 
 def main(argv=None) -> int:

@@ -5,7 +5,7 @@ variant per case on one figure."""
 from __future__ import annotations
 
 from atc_torchrl.experiments.budgets import PAPER_NAME, Options
-from atc_torchrl.experiments.jobs import Job, converged_text, grid, job_result, training_scores
+from atc_torchrl.experiments.jobs import Job, grid, job_result, status_text, training_job, training_scores
 from atc_torchrl.experiments.report import curves_png, folder, md_table, paper, write_outputs
 
 NAME = "convergence"
@@ -47,9 +47,8 @@ def report(opts: Options):
             cells = []
             for case in opts.cases:
                 row = next(r for r in rows if (r["variant"], r["case"], r["seed"]) == (variant, case, seed))
-                r = {"episodes": row["episodes"], "converged_at_episode": row["converged_at_episode"],
-                     "score_rolling": row["score_rolling"]} if row["episodes"] is not None else None
-                cells += [converged_text(r), paper_text(row["paper_episodes"])]
+                cells += [status_text(opts, training_job(opts, variant, case, seed)),
+                          paper_text(row["paper_episodes"])]
             table.append([f"{PAPER_NAME[variant]} s{seed}", *cells])
     for case in opts.cases:
         curves, marks = {}, {}
@@ -62,8 +61,9 @@ def report(opts: Options):
         figures += [f"![case {case}]({png.name})", ""]
     header = ["variant"] + [f"{c} {who}" for c in opts.cases for who in ("ours", "paper")]
     notes = [f"- Episodes until the last {b.window} training scores are all {b.aircraft} (the paper's rule); "
-             "\"not within N (rolling r)\": the budget N ran out first, r = the final rolling score. Every "
-             "variant of a case has the same budget; training stops at convergence.",
+             "\"not within N (rolling r)\": the budget N ran out first, r = the final rolling score; \"in "
+             "training\": a job not finished yet (its episodes so far). Every variant of a case has the same "
+             "budget; training stops at convergence.",
              f"- The baselines trained with psi = {opts.psi_baselines:g} (the paper: none), D2MAV-A with "
              f"{opts.psi('d2mav_a'):g}. The paper trained every variant for 100,000 episodes.",
              "- Curves: dotted lines mark convergence.", ""]

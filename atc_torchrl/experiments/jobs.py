@@ -96,9 +96,13 @@ def job_state(out: Path, job: Job) -> str:
         return "done"
     if _budget_free(result.get("job") or {}) != _budget_free(job.identity()):
         return "stale"
-    want = next(int(o.split("=", 1)[1]) for o in job.overrides if o.startswith("train.episodes="))
-    done = result.get("converged_at_episode") or result["episodes"] >= want
+    done = result.get("converged_at_episode") or result["episodes"] >= job_budget(job)
     return "done" if done else resumable
+
+
+def job_budget(job: Job) -> int:
+    """The job's training episode budget (its train.episodes=)."""
+    return next(int(o.split("=", 1)[1]) for o in job.overrides if o.startswith("train.episodes="))
 
 
 def _budget_free(identity: dict) -> dict:
@@ -200,6 +204,17 @@ def training_scores(out: Path, job: Job) -> list[int]:
         return load_checkpoint(path)["tracker"]["stats"]["score"].tolist()
     except (ConfigError, KeyError):
         return []
+
+
+def status_text(opts: Options, job: Job) -> str:
+    """A job's cell in the reports: converged_text when done, else how far its training is."""
+    if job_state(opts.out, job) == "done":
+        return converged_text(job_result(opts.out, job))
+    scores = training_scores(opts.out, job)
+    if not scores:
+        return "not started"
+    last = scores[-opts.budget.window:]
+    return f"in training: {len(scores):,} of {job_budget(job):,} episodes (rolling {sum(last) / len(last):.2f})"
 
 
 def converged_text(result: dict | None) -> str:

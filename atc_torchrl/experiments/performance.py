@@ -9,7 +9,7 @@ from atc_torchrl.experiments.budgets import PAPER_NAME, Options
 from atc_torchrl.experiments.evals import (
     CONVENTIONS, best_differs, bluesky_installed, checkpoint_eval, eval_result, scripted_eval, scripted_policies,
 )
-from atc_torchrl.experiments.jobs import Job, grid
+from atc_torchrl.experiments.jobs import Job, grid, job_state, status_text
 from atc_torchrl.experiments.report import DASH, md_table, paper, score, write_outputs
 
 log = logging.getLogger("atc_torchrl")
@@ -72,6 +72,7 @@ def report(opts: Options):
     for case, label, job, weights, policy, evs in rows_of(opts):
         theirs = (published.get(PAPER_NAME.get(policy, ""), {}) or {}).get(case)
         psi = f"{opts.psi(policy):g}" if job else DASH
+        shown = label if job is None or job_state(opts.out, job) == "done" else f"{label}: {status_text(opts, job)}"
         cells = []
         for setting, ev in evs.items():
             r = eval_result(opts.out, ev)
@@ -90,7 +91,7 @@ def report(opts: Options):
                              "los_pairs_per_episode": s.get("los_pairs_per_episode"),
                              "paper_mean": (theirs or {}).get("mean"), "paper_std": (theirs or {}).get("std"),
                              "paper_median": (theirs or {}).get("median")})
-        tables[case].append([label, psi, *cells, score(theirs)])
+        tables[case].append([shown, psi, *cells, score(theirs)])
     for case, table in tables.items():
         sections += [f"## Case {case}", "", md_table(header, table), ""]
     b = opts.budget

@@ -9,7 +9,7 @@ from pathlib import Path
 from atc_torchrl.experiments import actions, convergence, performance, referee, scaling, transfer
 from atc_torchrl.experiments.budgets import Options
 from atc_torchrl.experiments.evals import eval_result, run_evals
-from atc_torchrl.experiments.jobs import job_state, run_jobs
+from atc_torchrl.experiments.jobs import job_state, run_jobs, status_text
 
 log = logging.getLogger("atc_torchrl")
 
@@ -23,8 +23,8 @@ def run(names: list[str], opts: Options) -> int:
     jobs = [j for m in mods for j in m.jobs(opts)]
     log.info("%s: %d training jobs in %s (%s)", ", ".join(names), len({j.name for j in jobs}), opts.out,
              opts.budget.describe())
-    ok = run_jobs(opts, jobs)
-    evals = [e for m in mods for e in m.evals(opts)]
+    ok = run_jobs(opts, jobs) if opts.train else _trained(opts, jobs)
+    evals = [e for m in mods for e in m.evals(opts) if opts.train or e.source is None or ok.get(e.source)]
     ok = run_evals(opts, evals, ok)
     for m in mods:
         path = m.report(opts)
@@ -34,6 +34,18 @@ def run(names: list[str], opts: Options) -> int:
         log.info("%d of %d tasks failed: %s (rerun the same command to retry them)", len(failed), len(ok),
                  ", ".join(failed))
     return 1 if failed else 0
+
+
+def _trained(opts: Options, jobs: list) -> dict[str, bool]:
+    """--no-train: {name: True} of the jobs that are done; the others are left as they are (their evaluations
+    too), not counted as failures."""
+    ok = {}
+    for job in {j.name: j for j in jobs}.values():
+        if job_state(opts.out, job) == "done":
+            ok[job.name] = True
+        else:
+            log.info("job %s: %s; not trained (--no-train)", job.name, status_text(opts, job))
+    return ok
 
 
 def status(opts: Options) -> str:

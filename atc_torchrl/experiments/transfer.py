@@ -4,7 +4,7 @@ scratch: episodes to convergence (the paper: 908 against 37,172) and both learni
 from __future__ import annotations
 
 from atc_torchrl.experiments.budgets import Options
-from atc_torchrl.experiments.jobs import Job, converged_text, job_result, training_job, training_scores
+from atc_torchrl.experiments.jobs import Job, job_result, status_text, training_job, training_scores
 from atc_torchrl.experiments.report import curves_png, folder, md_table, paper, write_outputs
 
 NAME = "transfer"
@@ -48,7 +48,7 @@ def report(opts: Options):
                          "episodes": (r or {}).get("episodes"), "converged_at_episode": (r or {}).get("converged_at_episode"),
                          "score_rolling": (r or {}).get("score_rolling"), "wall_s": (r or {}).get("wall_s"),
                          "paper_episodes": theirs[key]})
-            table.append([key, seed, converged_text(r), f"{(r or {}).get('wall_s', 0):,.0f} s" if r else None,
+            table.append([key, seed, status_text(opts, job), f"{(r or {}).get('wall_s', 0):,.0f} s" if r else None,
                           f"{theirs[key]:,}"])
             curves[f"{key} s{seed}"] = training_scores(opts.out, job)
             marks[f"{key} s{seed}"] = (r or {}).get("converged_at_episode")
