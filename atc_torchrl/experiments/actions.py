@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from atc_torchrl.experiments.budgets import PAPER_NAME, Options
 from atc_torchrl.experiments.evals import checkpoint_eval, eval_result
-from atc_torchrl.experiments.jobs import Job, grid
+from atc_torchrl.experiments.jobs import Job, grid, labelled
 from atc_torchrl.experiments.report import bars_png, folder, md_table, write_outputs
 
 NAME = "actions"
@@ -50,7 +50,8 @@ def report(opts: Options):
                                  "speed_changes_per_aircraft": per_aircraft,
                                  "speed_changes_per_episode": s["speed_changes_per_episode"] if s else None,
                                  "score_mean": s["score_mean"] if s else None})
-                    table.append([case, seed, PAPER_NAME[variant], f"{opts.psi(variant):g}", mode,
+                    name = labelled(opts, job, PAPER_NAME[variant])
+                    table.append([case, seed, name, f"{opts.psi(variant):g}", mode,
                                   *(f"{100 * frac[a]:.1f}" if s else None for a in ACTIONS),
                                   f"{per_aircraft:.3f}" if s else None, f"{s['score_mean']:.2f}" if s else None])
                     changes[f"{PAPER_NAME[variant]} {mode}"].append(per_aircraft)

@@ -217,6 +217,13 @@ def status_text(opts: Options, job: Job) -> str:
     return f"in training: {len(scores):,} of {job_budget(job):,} episodes (rolling {sum(last) / len(last):.2f})"
 
 
+def labelled(opts: Options, job: Job | None, label: str) -> str:
+    """A report row's name: the label, with how far its training is when the job is not done."""
+    if job is None or job_state(opts.out, job) == "done":
+        return label
+    return f"{label}: {status_text(opts, job)}"
+
+
 def converged_text(result: dict | None) -> str:
     """'1,076' or 'not within 4,000 (rolling 29.1)' for a done job; a dash for none."""
     if not result:

@@ -9,7 +9,7 @@ from atc_torchrl.experiments.budgets import PAPER_NAME, Options
 from atc_torchrl.experiments.evals import (
     CONVENTIONS, best_differs, bluesky_installed, checkpoint_eval, eval_result, scripted_eval, scripted_policies,
 )
-from atc_torchrl.experiments.jobs import Job, grid, job_state, status_text
+from atc_torchrl.experiments.jobs import Job, grid, labelled
 from atc_torchrl.experiments.report import DASH, md_table, paper, score, write_outputs
 
 log = logging.getLogger("atc_torchrl")
@@ -72,7 +72,7 @@ def report(opts: Options):
     for case, label, job, weights, policy, evs in rows_of(opts):
         theirs = (published.get(PAPER_NAME.get(policy, ""), {}) or {}).get(case)
         psi = f"{opts.psi(policy):g}" if job else DASH
-        shown = label if job is None or job_state(opts.out, job) == "done" else f"{label}: {status_text(opts, job)}"
+        shown = labelled(opts, job, label)
         cells = []
         for setting, ev in evs.items():
             r = eval_result(opts.out, ev)
