@@ -115,7 +115,7 @@ def _stop(pool: cf.ProcessPoolExecutor, signum: int):
     """Pass the signal on to every worker (a training run saves last.pt and stops), wait for them; another
     Ctrl-C meanwhile passes on a second signal, which stops them at once."""
     while True:
-        for proc in list((getattr(pool, "_processes", None) or {}).values()):  # CPython's live workers
+        for proc in mp.active_children():  # the pool's live workers (this process starts no others)
             try:
                 os.kill(proc.pid, signum)
             except ProcessLookupError:
