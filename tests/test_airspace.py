@@ -355,3 +355,18 @@ def test_route_with_a_waypoint_added_warns(tmp_path, reverse):
         sec = load_sector(p)
     shared = float(re.search(r"overlap for ([\d.]+) nm", str(rec[0].message)).group(1))
     assert len(rec) == 1 and shared == pytest.approx(sec.route_length[0], abs=0.2)
+
+
+def test_sector_figure_command(tmp_path, capsys):
+    """python -m atc_torchrl.airspace.figure: a panel per sector (case D: its three) as a PNG; an unknown case
+    is one error line and exit 2."""
+    from PIL import Image
+
+    from atc_torchrl.airspace.figure import main
+
+    assert main([str(tmp_path / "abc.png")]) == 0 and main([str(tmp_path / "d.png"), "D"]) == 0
+    assert main([str(tmp_path / "a.png"), "A"]) == 0
+    wide, one = Image.open(tmp_path / "d.png").size, Image.open(tmp_path / "a.png").size
+    assert wide[0] > 2.5 * one[0] and Image.open(tmp_path / "abc.png").size == wide  # three panels each
+    assert main([str(tmp_path / "e.png"), "E"]) == 2
+    assert "unknown case 'E'" in capsys.readouterr().err and not (tmp_path / "e.png").exists()

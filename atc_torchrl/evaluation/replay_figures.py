@@ -24,34 +24,15 @@ from matplotlib.lines import Line2D  # noqa: E402
 from PIL import Image  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from atc_torchrl.airspace.figure import draw_sector, sector_bounds  # noqa: E402
 from atc_torchrl.evaluation.replay import ACTIONS, Episode  # noqa: E402
 
 ADVICE_COLORS = np.array([[0.12, 0.47, 0.71], [0.45, 0.45, 0.45], [0.17, 0.63, 0.17], [0.0, 0.0, 0.0]])  # d, h, a, none
-LOS_COLOR, NEAR_COLOR, ROUTE_COLOR = "red", "darkorange", "0.8"
+LOS_COLOR, NEAR_COLOR = "red", "darkorange"
 
 
 def _clock(seconds: float) -> str:
     return f"{int(seconds // 60)}:{int(seconds % 60):02d}"
-
-
-def _bounds(ep: Episode, margin: float = 8.0):
-    pts = np.concatenate(ep.sector.waypoints_xy)
-    return pts.min(0) - margin, pts.max(0) + margin
-
-
-def _draw_routes(ax, ep: Episode):
-    """Routes (grey, an arrow at each end's direction of travel, the name at the start), crossings."""
-    for name, xy in zip(ep.sector.route_names, ep.sector.waypoints_xy):
-        ax.plot(xy[:, 0], xy[:, 1], color=ROUTE_COLOR, lw=2.5, zorder=1, solid_capstyle="round")
-        ax.annotate("", xy=xy[-1], xytext=xy[-1] - 0.04 * (xy[-1] - xy[-2]) / np.linalg.norm(xy[-1] - xy[-2])
-                    * np.ptp(np.concatenate(ep.sector.waypoints_xy), 0).max(),
-                    arrowprops=dict(arrowstyle="-|>", color="0.6", lw=1.5), zorder=1)
-        ax.text(*xy[0], f" {name}", fontsize=8, color="0.4", ha="left", va="bottom", zorder=1)
-    cx = [(c.x, c.y) for c in ep.sector.crossings]
-    if cx:
-        ax.scatter(*np.array(cx).T, marker="+", s=40, color="0.55", lw=1, zorder=1)
-    lo, hi = _bounds(ep)
-    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal", xlabel="x east (nm)", ylabel="y north (nm)")
 
 
 def _pairs_under(xy: np.ndarray, limit: float) -> list[tuple[int, int]]:
@@ -65,7 +46,7 @@ class FrameArtist:
 
     def __init__(self, ep: Episode, title: str, near_nm: float, width_in: float = 6.4, dpi: int = 100):
         self.ep, self.title, self.near_nm = ep, title, near_nm
-        lo, hi = _bounds(ep)
+        lo, hi = sector_bounds(ep.sector)
         # fixed margins in inches around an equal-aspect map, so any sector fills the frame
         left, right, top, bottom = 0.75, 0.15, 0.6, 1.15
         ax_w = width_in - left - right
@@ -73,7 +54,7 @@ class FrameArtist:
         height = ax_h + top + bottom
         self.fig = plt.figure(figsize=(width_in, height), dpi=dpi)
         self.ax = self.fig.add_axes((left / width_in, bottom / height, ax_w / width_in, ax_h / height))
-        _draw_routes(self.ax, ep)
+        draw_sector(self.ax, ep.sector)
         self.arrow_nm = 0.035 * float(max(hi - lo))
         self.fig.legend(handles=legend_handles(ep, near_nm), loc="lower center", ncol=2, fontsize=7, frameon=False)
         self.dynamic = []
@@ -164,7 +145,7 @@ def write_gif(ep: Episode, path, title: str, near_nm: float = 5.0, every: int = 
 
 def _map_panel(ax, ep: Episode, ev: dict):
     """Routes, where the non-hold advisories were given, every LOS and near encounter."""
-    _draw_routes(ax, ep)
+    draw_sector(ax, ep.sector)
     for a, marker in ((0, "v"), (2, "^")):
         at = ep.action == a
         ax.scatter(*ep.position[at].T, marker=marker, s=10, color=ADVICE_COLORS[a], alpha=0.5, lw=0, zorder=3,
@@ -238,7 +219,7 @@ def _time_space(ax, ep: Episode, r: int, ev: dict):
 
 def write_summary(ep: Episode, path, title: str, ev: dict, dpi: int = 100) -> Path:
     """The one-page summary PNG: the map and three time series on top, a time-space diagram per route below."""
-    lo, hi = _bounds(ep)
+    lo, hi = sector_bounds(ep.sector)
     aspect = (hi[1] - lo[1]) / (hi[0] - lo[0])
     routes = ep.sector.num_routes
     cols = min(routes, 4)
