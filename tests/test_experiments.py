@@ -215,3 +215,10 @@ def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, cap
     finally:
         log.removeHandler(caplog.handler)
         result.write_text(saved)
+
+
+def test_report_only_writes_the_reports_and_runs_nothing(tmp_path):
+    assert main(["scaling", *ARGS, "--report-only", "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "scaling" / "scaling.md").read_text()
+    assert "| A | 0 | 4 | — |" in md  # nothing evaluated: dashes
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "evals").exists()

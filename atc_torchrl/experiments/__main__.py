@@ -2,7 +2,7 @@
 
     python -m atc_torchrl.experiments NAME [--budget tiny|full] [--out DIR] [--jobs 2] [--cases A,B,C]
                                            [--variants d2mav_a,...] [--seeds 0,1] [--psi-baselines 0] [--mvp]
-                                           [--no-train]
+                                           [--no-train | --report-only]
     python -m atc_torchrl.experiments list [--budget ...] [--out DIR]      # each experiment, its budget, its progress
     python -m atc_torchrl.experiments ship RUN_DIR_OR_CHECKPOINT policies/NAME.pt [--weights last|best]
 
@@ -48,6 +48,8 @@ def _parser() -> Parser:
     p.add_argument("--weights", choices=("last", "best"), default="last", help="ship: which checkpoint of a run")
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: evaluate and report the jobs that are done (the others: how far they are)")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the reports from what is done so far; train and evaluate nothing")
     return p
 
 
@@ -78,7 +80,7 @@ def options(args, p: Parser) -> Options:
             f"--variants {','.join(variants)}", f"--seeds {','.join(map(str, seeds))}"]
     argv += [f"--psi-baselines {args.psi_baselines:g}"] * (args.psi_baselines != 0) + ["--mvp"] * args.mvp
     return Options(BUDGETS[args.budget], out, args.jobs, cases, variants, seeds, args.psi_baselines, args.mvp,
-                   not args.no_train, tuple(argv))
+                   not args.no_train, not args.report_only, tuple(argv))
 
 
 def main(argv=None) -> int:

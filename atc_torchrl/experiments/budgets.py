@@ -81,6 +81,7 @@ class Options:
     psi_baselines: float = 0.0  # the speed-change penalty of every variant but D2MAV-A (the paper's: none)
     mvp: bool = False  # also fly BlueSky's MVP (speed only) for the performance table
     train: bool = True  # False (--no-train): evaluate and report the jobs that are done, train nothing
+    run: bool = True  # False (--report-only): write the reports from what is done, train and evaluate nothing
     argv: tuple = field(default=(), compare=False)  # the command line, as given (for the reports)
 
     def psi(self, variant: str) -> float:

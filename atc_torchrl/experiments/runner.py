@@ -23,9 +23,12 @@ def run(names: list[str], opts: Options) -> int:
     jobs = [j for m in mods for j in m.jobs(opts)]
     log.info("%s: %d training jobs in %s (%s)", ", ".join(names), len({j.name for j in jobs}), opts.out,
              opts.budget.describe())
-    ok = run_jobs(opts, jobs) if opts.train else _trained(opts, jobs)
-    evals = [e for m in mods for e in m.evals(opts) if opts.train or e.source is None or ok.get(e.source)]
-    ok = run_evals(opts, evals, ok)
+    if opts.run:
+        ok = run_jobs(opts, jobs) if opts.train else _trained(opts, jobs)
+        evals = [e for m in mods for e in m.evals(opts) if opts.train or e.source is None or ok.get(e.source)]
+        ok = run_evals(opts, evals, ok)
+    else:
+        ok = {}  # --report-only
     for m in mods:
         path = m.report(opts)
         log.info("%s: wrote %s", m.NAME, path)
