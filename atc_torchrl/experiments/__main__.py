@@ -116,8 +116,8 @@ def main(argv=None) -> int:
         sys.stderr.write(f"error: {exc}\n")
         return 2
     except (Interrupted, KeyboardInterrupt) as exc:
-        sys.stderr.write("interrupted: running training saved checkpoints/last.pt; rerun the same command to "
-                         "resume\n")
+        sys.stderr.write("interrupted: running training saved checkpoints/last.pt, a running BlueSky evaluation "
+                         "its finished episodes; rerun the same command to resume\n")
         return 128 + getattr(exc, "signum", signal.SIGINT)
 
 
