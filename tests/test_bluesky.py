@@ -330,3 +330,34 @@ def test_training_in_bluesky(tmp_path):
         ev = result["eval"][mode]
         assert ev["simulator"] == "bluesky" and "bluesky_cd_los_pairs_per_episode" in ev, mode
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
+
+
+def test_a_stopped_bluesky_evaluation_resumes_with_the_same_episodes(tmp_path, monkeypatch):
+    """BlueSky flies one episode at a time: stopped after its first episode, the evaluation goes on in a new
+    BlueSky env and gives the episodes, actions and BlueSky referee counts of a run never stopped."""
+    from atc_torchrl.evaluation import partial as partial_mod
+    from atc_torchrl.evaluation.evaluate import evaluate_policy
+    from atc_torchrl.models import RandomPolicy
+
+    cfg = dict(case="B", simulator="bluesky", aircraft=4, arrival_min_s=36.0, arrival_max_s=60.0,
+               bluesky={"dt_s": 12.0})
+
+    def run(path):
+        return evaluate_policy(RandomPolicy(seed=5), cfg, episodes=3, num_envs=1, seed=2, progress=False,
+                               resume=(path, {"policy": "random"}))[1]
+
+    full = run(tmp_path / "full.pt")
+    save = partial_mod.PartialEvaluation.save
+
+    def stop_after_one(self, stats, *args):
+        save(self, stats, *args)
+        if len(stats["score"]) == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", stop_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "stopped.pt")
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
+    resumed = run(tmp_path / "stopped.pt")
+    for k in ("score", "los_pairs", "speed_changes", "steps", "bluesky_los_pairs", "actions", "agent_steps"):
+        assert resumed[k] == full[k], k
