@@ -241,7 +241,10 @@ def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog)
     captured = _Captured("d2mav_a_A_s0_referee", shown)
     captured.write("[11:08:11] eval greedy: 40 / 200 episodes, 61 s\n")
     captured.write("[11:08:11] evaluation over 200 fresh episodes\n")
-    assert shown.getvalue() == "[11:08:11] eval d2mav_a_A_s0_referee: eval greedy: 40 / 200 episodes, 61 s\n"
+    captured.write("[11:08:12] resuming the evaluation after 70 episodes (partial_greedy.pt)\n")
+    assert shown.getvalue() == ("[11:08:11] eval d2mav_a_A_s0_referee: eval greedy: 40 / 200 episodes, 61 s\n"
+                                "[11:08:12] eval d2mav_a_A_s0_referee: resuming the evaluation after 70 episodes "
+                                "(partial_greedy.pt)\n")
     assert "evaluation over" in captured.getvalue()
 
 
@@ -273,8 +276,10 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     assert not (out / "result.json").exists()
     assert {f.name for f in out.glob("partial_*")} == {"partial_greedy.pt", "partial_sampled.pt"}
     monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
-    with caplog.at_level(logging.INFO, logger="atc_torchrl"):
-        rc, resumed, err = _run([*base, f"out={out}"], capsys)
+    log = logging.getLogger("atc_torchrl")  # it does not propagate once the CLI set it up: listen to it directly
+    log.addHandler(caplog.handler)
+    monkeypatch.setattr(log, "level", logging.INFO)
+    rc, resumed, err = _run([*base, f"out={out}"], capsys)
     assert rc == 0, err
     assert [r.getMessage() for r in caplog.records if "resuming" in r.getMessage()] == [
         f"resuming the evaluation after 4 episodes ({out / 'partial_greedy.pt'})",
@@ -293,8 +298,8 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
     (other / "partial_greedy.pt").write_bytes(b"not a torch file")
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="atc_torchrl"):
-        rc, again, err = _run([*base, f"out={other}"], capsys)
+    rc, again, err = _run([*base, f"out={other}"], capsys)
+    log.removeHandler(caplog.handler)
     assert rc == 0, err
     msgs = [r.getMessage() for r in caplog.records]
     assert any("unreadable" in m and "partial_greedy.pt" in m for m in msgs)

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 log = logging.getLogger("atc_torchrl")
+RESUMED = "resuming the evaluation after"  # the start of the line that says so (experiments pass it on)
 
 
 def file_digest(path: str | Path) -> str:
@@ -62,7 +63,7 @@ class PartialEvaluation:
         self.env.rng.set_state(saved["env_rng"])
         for g, s in zip(self.generators, saved["policy_rng"]):
             g.set_state(s)
-        log.info("resuming the evaluation after %d episodes (%s)", len(saved["stats"]["score"]), self.path)
+        log.info("%s %d episodes (%s)", RESUMED, len(saved["stats"]["score"]), self.path)
         return saved
 
     def save(self, stats: dict, actions: torch.Tensor, agent_steps: int, wall_s: float, env_rng: torch.Tensor):

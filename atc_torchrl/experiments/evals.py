@@ -103,17 +103,18 @@ def eval_result(out: Path, ev: Eval) -> dict | None:
 
 
 class _Captured(io.StringIO):
-    """The CLI's stderr, kept for its error lines; its progress lines (rollout.PROGRESS_LINE) go on to
-    `stream`, named by the evaluation."""
+    """The CLI's stderr, kept for its error lines; its progress lines (rollout.PROGRESS_LINE) and the line
+    saying it resumed a stopped evaluation (partial.RESUMED) go on to `stream`, named by the evaluation."""
 
     def __init__(self, label: str, stream):
-        from atc_torchrl.evaluation.rollout import PROGRESS_LINE  # (torch: imported when evaluations run)
+        from atc_torchrl.evaluation.partial import RESUMED  # (torch: imported when evaluations run)
+        from atc_torchrl.evaluation.rollout import PROGRESS_LINE
 
         super().__init__()
-        self.label, self.stream, self.progress_line = label, stream, PROGRESS_LINE
+        self.label, self.stream, self.progress_line, self.resumed = label, stream, PROGRESS_LINE, RESUMED
 
     def write(self, text: str) -> int:
-        if self.progress_line.search(text.rstrip()):
+        if self.progress_line.search(text.rstrip()) or self.resumed in text:
             self.stream.write(text.replace("] ", f"] eval {self.label}: ", 1))
             self.stream.flush()
         return super().write(text)
