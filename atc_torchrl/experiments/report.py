@@ -115,16 +115,20 @@ def curves_png(path: Path, curves: dict, window: int, optimum: float, title: str
     return _save(fig, ax, path, "lower right")
 
 
-def lines_png(path: Path, series: dict, xlabel: str, ylabel: str, title: str, ylim=None) -> Path:
-    """series: label -> (xs, ys); labels ending in 'sampled' are dashed."""
+def lines_png(path: Path, panels: list[dict], title: str) -> Path:
+    """Side-by-side panels of lines; each panel: series (label -> (xs, ys); labels ending in 'sampled' are
+    dashed), xlabel, ylabel and optionally ylim."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for label, (xs, ys) in series.items():
-        ax.plot(xs, ys, marker="o", ms=3, ls="--" if label.endswith("sampled") else "-", label=label)
-    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
-    if ylim:
-        ax.set_ylim(*ylim)
-    return _save(fig, ax, path)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        for label, (xs, ys) in panel["series"].items():
+            ax.plot(xs, ys, marker="o", ms=3, ls="--" if label.endswith("sampled") else "-", label=label)
+        ax.set(xlabel=panel["xlabel"], ylabel=panel["ylabel"])
+        if panel.get("ylim"):
+            ax.set_ylim(*panel["ylim"])
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    return _save(fig, axes[0][-1], path)
 
 
 def bars_png(path: Path, groups: list[str], bars: dict, ylabel: str, title: str, stacked: dict | None = None,

@@ -1,5 +1,5 @@
 """Scaling: each case's D2MAV-A, unchanged, on other aircraft counts: normalised score (score / aircraft)
-and LOS per 100 aircraft, both modes; one figure (normalised score vs aircraft, a line per case)."""
+and LOS per 100 aircraft, both modes; one figure (a panel for each, a line per case and mode)."""
 
 from __future__ import annotations
 
@@ -34,10 +34,11 @@ def evals(opts: Options) -> list:
 
 def report(opts: Options):
     b, d = opts.budget, folder(opts, NAME)
-    rows, table, series, commands = [], [], {}, []
+    rows, table, series, los_series, commands = [], [], {}, {}, []
     for job in jobs(opts):
         for mode in MODES:
             series[f"case {job.case} s{job.seed} {mode}"] = ([], [])
+            los_series[f"case {job.case} s{job.seed} {mode}"] = ([], [])
         for n in b.scaling_aircraft:
             ev = _eval(opts, job, n)
             commands.append(ev.command())
@@ -52,13 +53,17 @@ def report(opts: Options):
                              "normalised_score": norm, "los_per_100_aircraft": los})
                 cells += [f"{norm:.4f}" if s else None, f"{los:.2f}" if s else None]
                 if s:
-                    xs, ys = series[f"case {job.case} s{job.seed} {mode}"]
-                    xs.append(n)
-                    ys.append(norm)
+                    for store, value in ((series, norm), (los_series, los)):
+                        xs, ys = store[f"case {job.case} s{job.seed} {mode}"]
+                        xs.append(n)
+                        ys.append(value)
             table.append([job.case, job.seed, n, *cells, "≈ 1.0" if 10 <= n <= 100 else "—"])
-    png = lines_png(d / "scaling.png", series, "aircraft per episode", "normalised score (score / aircraft)",
-                    "D2MAV-A trained on 30 aircraft" if b.aircraft == 30 else f"D2MAV-A trained on {b.aircraft}",
-                    ylim=(0, 1.05))
+    trained = f"D2MAV-A trained on {b.aircraft} aircraft, unchanged"
+    png = lines_png(d / "scaling.png", [
+        {"series": series, "xlabel": "aircraft per episode", "ylabel": "normalised score (score / aircraft)",
+         "ylim": (0, 1.05)},
+        {"series": los_series, "xlabel": "aircraft per episode", "ylabel": "aircraft lost to LOS per 100 aircraft"},
+    ], trained)
     header = ["case", "seed", "aircraft", "greedy score / aircraft", "greedy LOS / 100 aircraft",
               "sampled score / aircraft", "sampled LOS / 100 aircraft", "paper"]
     notes = [f"- Each case's D2MAV-A (final weights, trained on {b.aircraft} aircraft) unchanged, {b.eval_episodes} "
