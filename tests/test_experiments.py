@@ -137,7 +137,7 @@ def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):
     from dataclasses import replace
 
     from atc_torchrl.experiments.budgets import BUDGETS, Options
-    from atc_torchrl.experiments.jobs import job_state, run_dir, training_job
+    from atc_torchrl.experiments.jobs import job_state, run_dir, status_text, training_job
     from atc_torchrl.experiments.report import write_json
 
     tiny = BUDGETS["tiny"]
@@ -156,6 +156,8 @@ def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):
     assert training_job(psi, "d2mav", "A", 0).name == "d2mav_A_s0_psi0.001"  # other settings, another folder
     stale = replace(job, overrides=(*job.overrides, "algo.lr=1e-4"))
     assert job_state(tmp_path, stale) == "stale"
+    assert status_text(opts, stale) == "its folder holds a run with other settings"
+    assert status_text(opts, training_job(opts, "d2ma", "A", 0)) == "not started"
     write_json(d / "result.json", {"job": job.identity(), "episodes": 4, "converged_at_episode": 3})
     assert job_state(tmp_path, training_job(more, "d2mav", "A", 0)) == "done"  # converged: nothing to extend
 

@@ -208,8 +208,11 @@ def training_scores(out: Path, job: Job) -> list[int]:
 
 def status_text(opts: Options, job: Job) -> str:
     """A job's cell in the reports: converged_text when done, else how far its training is."""
-    if job_state(opts.out, job) == "done":
+    state = job_state(opts.out, job)
+    if state == "done":
         return converged_text(job_result(opts.out, job))
+    if state == "stale":
+        return "its folder holds a run with other settings"
     scores = training_scores(opts.out, job)
     if not scores:
         return "not started"
