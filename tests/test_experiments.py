@@ -224,3 +224,18 @@ def test_report_only_writes_the_reports_and_runs_nothing(tmp_path):
     md = (tmp_path / "scaling" / "scaling.md").read_text()
     assert "| A | 0 | 4 | — |" in md  # nothing evaluated: dashes
     assert not (tmp_path / "runs").exists() and not (tmp_path / "evals").exists()
+
+
+def test_bluesky_evaluations_do_not_depend_on_jobs(tmp_path):
+    """The referee's and MVP's evaluations play one stream in one process whatever --jobs: the same
+    arguments (so the same episodes, and a result done with --jobs 1 is current for --jobs 2)."""
+    from dataclasses import replace
+
+    from atc_torchrl.experiments import performance, referee
+    from atc_torchrl.experiments.budgets import BUDGETS, Options
+
+    one = Options(BUDGETS["full"], tmp_path, jobs=1, mvp=True)
+    two = replace(one, jobs=2)
+    for mod in (referee, performance):
+        assert [(e.label, e.argv) for e in mod.evals(one)] == [(e.label, e.argv) for e in mod.evals(two)], mod
+    assert all("workers=1" in e.argv for e in referee.evals(two))

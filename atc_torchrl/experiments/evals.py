@@ -45,6 +45,12 @@ def bluesky_installed() -> bool:
     return importlib.util.find_spec("bluesky") is not None
 
 
+# BlueSky evaluations play one episode stream in one process, whatever --jobs: with workers=W the episodes
+# are W other seed streams, so a result would depend on the machine's process count (and `all --jobs 2` would
+# redo what `--jobs 1` did). --jobs runs several such evaluations side by side instead.
+BLUESKY_WORKERS = ("workers=1", "num_envs=1")
+
+
 def eval_dir(out: Path, label: str) -> Path:
     return Path(out) / "evals" / label
 

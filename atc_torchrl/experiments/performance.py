@@ -7,7 +7,8 @@ import logging
 
 from atc_torchrl.experiments.budgets import PAPER_NAME, Options
 from atc_torchrl.experiments.evals import (
-    CONVENTIONS, best_differs, bluesky_installed, checkpoint_eval, eval_result, scripted_eval, scripted_policies,
+    BLUESKY_WORKERS, CONVENTIONS, best_differs, bluesky_installed, checkpoint_eval, eval_result, scripted_eval,
+    scripted_policies,
 )
 from atc_torchrl.experiments.jobs import Job, grid, labelled
 from atc_torchrl.experiments.report import DASH, md_table, paper, score, write_outputs
@@ -31,7 +32,7 @@ def jobs(opts: Options) -> list[Job]:
 
 
 def _mvp_extra(opts: Options) -> tuple:
-    return ("simulator=bluesky", f"workers={opts.jobs}", *opts.budget.referee)
+    return ("simulator=bluesky", *BLUESKY_WORKERS, *opts.budget.referee)
 
 
 def _scripted(opts: Options) -> list[str]:

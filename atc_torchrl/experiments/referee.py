@@ -7,7 +7,9 @@ from __future__ import annotations
 import logging
 
 from atc_torchrl.experiments.budgets import Options
-from atc_torchrl.experiments.evals import bluesky_installed, checkpoint_eval, eval_result, scripted_eval, scripted_policies
+from atc_torchrl.experiments.evals import (
+    BLUESKY_WORKERS, bluesky_installed, checkpoint_eval, eval_result, scripted_eval, scripted_policies,
+)
 from atc_torchrl.experiments.jobs import Job, grid
 from atc_torchrl.experiments.report import DASH, md_table, paper, score, write_outputs
 
@@ -20,7 +22,7 @@ TITLE = "BlueSky as referee of the final D2MAV-A policies"
 def budget_text(opts: Options) -> str:
     b = opts.budget
     return (f"{b.referee_episodes} BlueSky episodes per case ({b.referee_mode} mode{'s' if b.referee_mode == 'both' else ''}), "
-            f"{opts.jobs} processes")
+            f"one process each, {opts.jobs} at once")
 
 
 def jobs(opts: Options) -> list[Job]:
@@ -30,8 +32,8 @@ def jobs(opts: Options) -> list[Job]:
 def _extra(opts: Options, simulator: str, scripted: bool = False) -> tuple:
     b = opts.budget
     mode = () if scripted else (f"mode={b.referee_mode}",)
-    # the same worker count and one episode per process on both backends: the same episode streams (paired)
-    return (f"simulator={simulator}", f"workers={opts.jobs}", "num_envs=1", *mode, *b.referee)
+    # one process, one episode at a time on both backends: the same episode stream (paired)
+    return (f"simulator={simulator}", *BLUESKY_WORKERS, *mode, *b.referee)
 
 
 def _evals(opts: Options, job: Job) -> dict:
