@@ -106,6 +106,7 @@ def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, caplog):
     (["performance", "--cases", "A,E"], "'E' is not one of A, B, C"),
     (["scaling", "--variants", "d2mav_x"], "'d2mav_x' is not one of"),
     (["ship", "only_one_path"], "ship takes two paths"),
+    (["performance", "--no-train", "--report-only"], "not allowed with argument --no-train"),
 ])
 def test_bad_input_is_one_error_line_and_exit_2(argv, says, capsys):
     with pytest.raises(SystemExit) as exc:

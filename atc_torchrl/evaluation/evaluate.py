@@ -31,15 +31,14 @@ def _play_shard(policy, cfg: dict, episodes: int, num_envs: int, seed: int, shar
     """One process's share of an evaluation: shard 0 is the single-process evaluation's episode stream.
     resume: (file, identity) -> this shard's episodes are saved to and resumed from <file>[.<shard>]."""
     from atc_torchrl import make_env
-    from atc_torchrl.evaluation.partial import PartialEvaluation
+    from atc_torchrl.evaluation.partial import PartialEvaluation, policy_generators
     from atc_torchrl.evaluation.rollout import play
     from atc_torchrl.utils.seeding import derive_seed
 
     if shard:  # worker processes: torch threads as the parent's, own action-sampling streams
         torch.set_num_threads(1)
-        for m in policy.modules():
-            if isinstance(getattr(m, "generator", None), torch.Generator):
-                m.generator.manual_seed(derive_seed(seed, f"{stream}/actions/{shard}"))
+        for g in policy_generators(policy):
+            g.manual_seed(derive_seed(seed, f"{stream}/actions/{shard}"))
     env_seed = derive_seed(seed, stream if shard == 0 else f"{stream}/{shard}")
     env = make_env(num_envs=num_envs, seed=env_seed, device=device, **cfg)
     desc, position = (desc, None) if shard == 0 else (f"{desc} worker {shard}", shard - 1)  # a bar each

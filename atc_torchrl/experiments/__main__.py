@@ -46,10 +46,11 @@ def _parser() -> Parser:
                    help="speed-change penalty of the baselines (the paper's: 0, none)")
     p.add_argument("--mvp", action="store_true", help="performance: also fly BlueSky's MVP (speed only)")
     p.add_argument("--weights", choices=("last", "best"), default="last", help="ship: which checkpoint of a run")
-    p.add_argument("--no-train", action="store_true",
-                   help="train nothing: evaluate and report the jobs that are done (the others: how far they are)")
-    p.add_argument("--report-only", action="store_true",
-                   help="write the reports from what is done so far; train and evaluate nothing")
+    only = p.add_mutually_exclusive_group()
+    only.add_argument("--no-train", action="store_true",
+                      help="train nothing: evaluate and report the jobs that are done (the others: how far they are)")
+    only.add_argument("--report-only", action="store_true",
+                      help="write the reports from what is done so far; train and evaluate nothing")
     return p
 
 
