@@ -306,6 +306,22 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     assert any("of another evaluation" in m and "partial_sampled.pt" in m for m in msgs)
     assert (other / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
 
+    # a partial file written by a version with other stats (here one without "sector"): starts over
+    older = tmp_path / "older"
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", stop_in_sampled)
+    assert _run([*base, f"out={older}"], capsys)[0] == 130
+    monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
+    saved = torch.load(older / "partial_sampled.pt", weights_only=True)
+    del saved["stats"]["sector"]
+    torch.save(saved, older / "partial_sampled.pt")
+    caplog.clear()
+    log.addHandler(caplog.handler)
+    rc, _, err = _run([*base, f"out={older}"], capsys)
+    log.removeHandler(caplog.handler)
+    assert rc == 0, err
+    assert any("holds the stats" in m and "partial_sampled.pt" in m for m in (r.getMessage() for r in caplog.records))
+    assert (older / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
+
 
 def test_a_mix_of_sectors_is_summarised_per_sector(tmp_path, capsys):
     """Case D: result.json has each sector's episodes and score, which agree with episodes.csv's sector

@@ -60,6 +60,13 @@ class PartialEvaluation:
         if not isinstance(saved, dict) or saved.get("fingerprint") != self.fingerprint:
             log.info("partial evaluation %s is of another evaluation: starting over", self.path)
             return None
+        # The stats this environment reports, checked apart from the fingerprint (which leaves them out, so a
+        # code change that adds a stat does not void every saved evaluation): a mismatch starts over.
+        keys = set(self.env.observation_spec["stats"].keys())
+        if set(saved["stats"]) != keys:
+            log.warning("partial evaluation %s holds the stats %s, this environment reports %s: starting over",
+                        self.path, sorted(saved["stats"]), sorted(keys))
+            return None
         self.env.rng.set_state(saved["env_rng"])
         for g, s in zip(self.generators, saved["policy_rng"]):
             g.set_state(s)
