@@ -5,7 +5,8 @@ variant per case on one figure."""
 from __future__ import annotations
 
 from atc_torchrl.experiments.budgets import PAPER_NAME, Options
-from atc_torchrl.experiments.jobs import Job, grid, job_result, status_text, training_job, training_scores
+from atc_torchrl.experiments.jobs import (Job, converged_text, grid, job_result, job_state, status_text, training_job,
+                                          training_scores)
 from atc_torchrl.experiments.report import curves_png, folder, md_table, paper, write_outputs
 
 NAME = "convergence"
@@ -30,6 +31,19 @@ def paper_text(n) -> str:
     return f"{n:,}" if n else "did not converge in 100,000"
 
 
+def median_text(opts: Options, variant: str, case: str) -> str:
+    """The median episodes to convergence over a variant's finished seeds of a case; a seed that ran out of
+    budget counts as more than any that converged (so the median itself may be "not within")."""
+    jobs = [training_job(opts, variant, case, seed) for seed in opts.seeds]
+    done = [job_result(opts.out, j) for j in jobs if job_state(opts.out, j) == "done"]
+    if not done:
+        return "—"
+    key = sorted(r.get("converged_at_episode") or float("inf") for r in done)
+    mid = key[(len(key) - 1) // 2] if len(key) % 2 else (key[len(key) // 2 - 1] + key[len(key) // 2]) / 2
+    text = f"not within {opts.budget.episodes[case]:,}" if mid == float("inf") else f"{mid:,.0f}"
+    return f"{text} ({len(done)} seeds: {', '.join(converged_text(r) for r in done)})"
+
+
 def report(opts: Options):
     published = paper()["episodes_to_convergence"]
     b, d = opts.budget, folder(opts, NAME)
@@ -43,13 +57,18 @@ def report(opts: Options):
                      "score_rolling": (r or {}).get("score_rolling"), "wall_s": (r or {}).get("wall_s"),
                      "paper_episodes": theirs})
     for variant in opts.variants:
+        shown = 0
         for seed in opts.seeds:
-            cells = []
-            for case in opts.cases:
-                row = next(r for r in rows if (r["variant"], r["case"], r["seed"]) == (variant, case, seed))
-                cells += [status_text(opts, training_job(opts, variant, case, seed)),
-                          paper_text(row["paper_episodes"])]
-            table.append([f"{PAPER_NAME[variant]} s{seed}", *cells])
+            texts = [status_text(opts, training_job(opts, variant, case, seed)) for case in opts.cases]
+            if seed != opts.seeds[0] and all(t == "not started" for t in texts):
+                continue  # an extra seed nobody ran: no row of dashes
+            shown += 1
+            table.append([f"{PAPER_NAME[variant]} s{seed}",
+                          *(c for case, t in zip(opts.cases, texts) for c in (t, paper_text(published[PAPER_NAME[variant]][case])))])
+        if shown > 1:
+            table.append([f"{PAPER_NAME[variant]}, median of the seeds",
+                          *(c for case in opts.cases for c in (median_text(opts, variant, case),
+                                                               paper_text(published[PAPER_NAME[variant]][case])))])
     for case in opts.cases:
         curves, marks = {}, {}
         for job in grid(opts, cases=[case]):
