@@ -32,11 +32,11 @@ def paper_text(n) -> str:
 
 
 def median_text(opts: Options, variant: str, case: str) -> str:
-    """The median episodes to convergence over a variant's finished seeds of a case; a seed that ran out of
-    budget counts as more than any that converged (so the median itself may be "not within")."""
+    """The median episodes to convergence over a variant's finished seeds of a case (a dash below two); a seed
+    that ran out of budget counts as more than any that converged (so the median itself may be "not within")."""
     jobs = [training_job(opts, variant, case, seed) for seed in opts.seeds]
     done = [job_result(opts.out, j) for j in jobs if job_state(opts.out, j) == "done"]
-    if not done:
+    if len(done) < 2:  # one seed: its own row says it
         return "—"
     key = sorted(r.get("converged_at_episode") or float("inf") for r in done)
     mid = key[(len(key) - 1) // 2] if len(key) % 2 else (key[len(key) // 2 - 1] + key[len(key) // 2]) / 2
