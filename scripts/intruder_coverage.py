@@ -34,6 +34,7 @@ class Coverage:
         self.top_weight = 0.0  # the largest weight of each row (1 = all attention on one intruder)
         self.nearest_weight = 0.0  # the weight of the nearest intruder
 
+    @torch.no_grad()
     def record(self, net, s, own, intruders, mask):
         counts = mask.sum(-1)
         self.hist += torch.bincount(counts.clamp_max(len(self.hist) - 1), minlength=len(self.hist))

@@ -1,0 +1,83 @@
+"""The study's analysis scripts (scripts/): paired score differences, the attention coverage of the
+N-closest baselines, each sector's rolling curve."""
+
+import csv
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _eval_folder(path: Path, scores: dict, seed=7):
+    path.mkdir()
+    with open(path / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["mode", "episode", "score"])
+        for mode, values in scores.items():
+            w.writerows([mode, i, v] for i, v in enumerate(values))
+    (path / "result.json").write_text(json.dumps({"case": "B", "aircraft": 30, "eval_seed": seed,
+                                                  "simulator": "vector"}))
+    return path
+
+
+def test_paired_scores_pairs_the_episodes_and_refuses_other_episodes(tmp_path):
+    ref = _eval_folder(tmp_path / "ref", {"greedy": [30, 30, 29, 30]})
+    other = _eval_folder(tmp_path / "other", {"greedy": [30, 28, 29, 29]})
+    run = [sys.executable, str(ROOT / "scripts" / "paired_scores.py"), str(ref)]
+    out = subprocess.run([*run, str(other)], capture_output=True, text=True, check=True).stdout
+    # differences 0, 2, 0, 1: mean 0.75, SE = std / sqrt(4) = 0.957 / 2
+    assert "| other | greedy | +0.750 +- 0.479 | 4 | 1 / 4 |" in out
+    elsewhere = _eval_folder(tmp_path / "elsewhere", {"greedy": [30, 30, 30, 30]}, seed=8)
+    bad = subprocess.run([*run, str(elsewhere)], capture_output=True, text=True)
+    assert bad.returncode != 0 and "other episodes than" in bad.stderr
+
+
+def test_coverage_is_complete_when_no_aircraft_has_more_intruders_than_n():
+    from atc_torchrl.models.attention import D2MAVANet
+
+    cov_mod = _script("intruder_coverage")
+    torch.manual_seed(0)
+    net = D2MAVANet()
+    own, intruders = torch.rand(64, 5), torch.rand(64, 8, 7)
+    counts = torch.randint(0, 9, (64,))
+    mask = torch.arange(8) < counts.unsqueeze(-1)
+    intruders = intruders * mask.unsqueeze(-1)
+    small = cov_mod.Coverage(n=8)  # N as large as the width: every intruder is kept
+    small.record(net, net.own_encoder(own), own, intruders, mask)
+    r = small.report()
+    assert r["mass_time_all"] == pytest.approx(1.0) and r["mass_distance_all"] == pytest.approx(1.0)
+    assert r["share_over_n"] == 0 and r["agent_steps"] == 64
+    tight = cov_mod.Coverage(n=1)  # one kept: its mass is the weight of the nearest, below 1 with company
+    tight.record(net, net.own_encoder(own), own, intruders, mask)
+    t = tight.report()
+    assert t["mass_distance_all"] == pytest.approx(t["nearest_weight"]) and t["mass_distance_over_n"] < 1
+    assert t["share_over_n"] == pytest.approx(float((counts > 1).float().mean()))
+
+
+def test_sector_curves_draws_a_case_d_run(tmp_path):
+    scalars = tmp_path / "run" / "csv" / "run" / "scalars"
+    scalars.mkdir(parents=True)
+    for name, values in {"episodes": [10, 20, 30], "score_rolling": [28, 29, 30],
+                         "score_rolling_A": ["nan", 25, 30], "score_rolling_B": [29, 29.5, 30],
+                         "score_rolling_C": [30, 30, 30]}.items():
+        (scalars / f"{name}.csv").write_text("".join(f"{i},{v}\n" for i, v in enumerate(values)))
+    png = tmp_path / "sectors.png"
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "sector_curves.py"), str(tmp_path / "run"),
+                    "--out", str(png)], check=True, capture_output=True)
+    assert png.stat().st_size > 1000
+    missing = subprocess.run([sys.executable, str(ROOT / "scripts" / "sector_curves.py"), str(tmp_path),
+                              "--out", str(png)], capture_output=True, text=True)
+    assert missing.returncode != 0 and "no csv/*/scalars/episodes.csv" in missing.stderr
