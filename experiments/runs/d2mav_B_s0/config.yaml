@@ -13,6 +13,7 @@ env:
   performance: legacy
   dynamics: {}
   compile: auto
+  sync_free: auto
   reward:
     alpha: 0.1
     delta: 0.05
@@ -77,5 +78,6 @@ checkpoint:
   select_episodes: 50
 seed: 0
 threads: 1
-resume: null
+device: cpu
+resume: /work/main/experiments/runs/d2mav_B_s0/checkpoints/last.pt
 init_from: null
