@@ -46,10 +46,11 @@ class Coverage:
         eta, _ = net.attention(s, intruders, mask)
         top = eta.argmax(-1, keepdim=True)
         self.top_weight += float(eta.max(-1).values[some].sum())
-        nearest = sort_intruders(relevance_key(own, intruders, "distance"), mask)[:, :1]
-        self.nearest_weight += float(eta.gather(1, nearest)[some].sum())
         for sort in ("distance", "time"):
-            picks = sort_intruders(relevance_key(own, intruders, sort), mask)[:, : self.n]
+            order = sort_intruders(relevance_key(own, intruders, sort), mask)
+            if sort == "distance":  # the nearest intruder: the first of the distance order
+                self.nearest_weight += float(eta.gather(1, order[:, :1])[some].sum())
+            picks = order[:, : self.n]
             mass = eta.gather(1, picks).sum(-1)  # padding has zero weight, so picks beyond the count add 0
             self.sums[f"{sort}_all"] += float(mass[some].sum())
             self.sums[f"{sort}_over_n"] += float(mass[over].sum())

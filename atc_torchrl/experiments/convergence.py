@@ -4,6 +4,8 @@ variant per case on one figure."""
 
 from __future__ import annotations
 
+import statistics
+
 from atc_torchrl.experiments.budgets import PAPER_NAME, Options
 from atc_torchrl.experiments.jobs import (Job, converged_text, grid, job_result, job_state, status_text, training_job,
                                           training_scores)
@@ -38,8 +40,7 @@ def median_text(opts: Options, variant: str, case: str) -> str:
     done = [job_result(opts.out, j) for j in jobs if job_state(opts.out, j) == "done"]
     if len(done) < 2:  # one seed: its own row says it
         return "—"
-    key = sorted(r.get("converged_at_episode") or float("inf") for r in done)
-    mid = key[(len(key) - 1) // 2] if len(key) % 2 else (key[len(key) // 2 - 1] + key[len(key) // 2]) / 2
+    mid = statistics.median(r.get("converged_at_episode") or float("inf") for r in done)
     text = f"not within {opts.budget.episodes[case]:,}" if mid == float("inf") else f"{mid:,.0f}"
     return f"{text} ({len(done)} seeds: {', '.join(converged_text(r) for r in done)})"
 
@@ -57,18 +58,17 @@ def report(opts: Options):
                      "score_rolling": (r or {}).get("score_rolling"), "wall_s": (r or {}).get("wall_s"),
                      "paper_episodes": theirs})
     for variant in opts.variants:
+        theirs = [paper_text(published[PAPER_NAME[variant]][case]) for case in opts.cases]
         shown = 0
         for seed in opts.seeds:
             texts = [status_text(opts, training_job(opts, variant, case, seed)) for case in opts.cases]
             if seed != opts.seeds[0] and all(t == "not started" for t in texts):
                 continue  # an extra seed nobody ran: no row of dashes
             shown += 1
-            table.append([f"{PAPER_NAME[variant]} s{seed}",
-                          *(c for case, t in zip(opts.cases, texts) for c in (t, paper_text(published[PAPER_NAME[variant]][case])))])
+            table.append([f"{PAPER_NAME[variant]} s{seed}", *(c for pair in zip(texts, theirs) for c in pair)])
         if shown > 1:
-            table.append([f"{PAPER_NAME[variant]}, median of the seeds",
-                          *(c for case in opts.cases for c in (median_text(opts, variant, case),
-                                                               paper_text(published[PAPER_NAME[variant]][case])))])
+            medians = [median_text(opts, variant, case) for case in opts.cases]
+            table.append([f"{PAPER_NAME[variant]}, median of the seeds", *(c for pair in zip(medians, theirs) for c in pair)])
     for case in opts.cases:
         curves, marks = {}, {}
         for job in grid(opts, cases=[case]):
