@@ -244,14 +244,16 @@ def test_bluesky_evaluations_do_not_depend_on_jobs(tmp_path):
 
 def test_convergence_over_seeds_gives_each_seed_and_their_median(out):
     """With several seeds: a row per seed that ran, the median of the finished ones, and no rows for the
-    seeds of a variant that never ran."""
+    seeds of a variant that never ran; a later seed's case that never ran is a dash."""
     argv = ["--budget", "tiny", "--jobs", "1", "--cases", "A", "--seeds", "0,1", "--out", str(out)]
     assert main(["convergence", *argv, "--variants", "d2mav_a"]) == 0  # trains seed 1 (seed 0 is done)
-    assert main(["convergence", *argv, "--variants", "d2mav_a,d2ma", "--report-only"]) == 0
+    assert main(["convergence", *argv, "--variants", "d2mav_a,d2ma", "--cases", "A,B", "--report-only"]) == 0
     md = (out / "convergence" / "convergence.md").read_text()
     results = [json.loads((out / "runs" / f"d2mav_a_A_s{s}" / "result.json").read_text()) for s in (0, 1)]
     each = [r["converged_at_episode"] or float("inf") for r in results]
     assert "| D2MAV-A s0 |" in md and "| D2MAV-A s1 |" in md
+    s1_row = next(line for line in md.splitlines() if line.startswith("| D2MAV-A s1 |"))
+    assert s1_row.count("| — |") == 1 and "not started" not in s1_row  # seed 1 ran A only: B is a dash
     median_row = next(line for line in md.splitlines() if line.startswith("| D2MAV-A, median of the seeds |"))
     assert "(2 seeds: " in median_row
     if all(e != float("inf") for e in each):

@@ -62,8 +62,10 @@ def report(opts: Options):
         shown = 0
         for seed in opts.seeds:
             texts = [status_text(opts, training_job(opts, variant, case, seed)) for case in opts.cases]
-            if seed != opts.seeds[0] and all(t == "not started" for t in texts):
-                continue  # an extra seed nobody ran: no row of dashes
+            if seed != opts.seeds[0]:
+                if all(t == "not started" for t in texts):
+                    continue  # an extra seed nobody ran: no row of dashes
+                texts = ["—" if t == "not started" else t for t in texts]  # extra seeds are run case by case
             shown += 1
             table.append([f"{PAPER_NAME[variant]} s{seed}", *(c for pair in zip(texts, theirs) for c in pair)])
         if shown > 1:
@@ -82,7 +84,7 @@ def report(opts: Options):
     notes = [f"- Episodes until the last {b.window} training scores are all {b.aircraft} (the paper's rule); "
              "\"not within N (rolling r)\": the budget N ran out first, r = the final rolling score; \"in "
              "training\": a job not finished yet (its episodes so far). Every variant of a case has the same "
-             "budget; training stops at convergence.",
+             "budget; training stops at convergence. \"—\" in a later seed's row: that seed not run on that case.",
              f"- The baselines trained with psi = {opts.psi_baselines:g} (the paper: none), D2MAV-A with "
              f"{opts.psi('d2mav_a'):g}. The paper trained every variant for 100,000 episodes.",
              "- Curves: dotted lines mark convergence.", ""]
