@@ -66,6 +66,9 @@ def check_against_episodes_csv(r: dict, out: Path) -> dict[str, list[int]]:
         assert s["score_mean"] == pytest.approx(np.mean(score), abs=5e-5)
         assert s["score_std"] == pytest.approx(np.std(score, ddof=1), abs=5e-5)
         assert s["score_median"] == pytest.approx(np.median(score), abs=1e-9)
+        if s.get("speed_manoeuvres_per_aircraft") is not None:
+            total = sum(int(x["speed_manoeuvres"]) for x in mine)
+            assert s["speed_manoeuvres_per_aircraft"] == pytest.approx(total / (len(mine) * r["aircraft"]), abs=5e-5)
         for key in ("los_aircraft", "los_pairs"):
             assert s[f"{key}_per_episode"] == pytest.approx(np.mean([int(x[key]) for x in mine]), abs=5e-5), key
         assert all(int(x["aircraft"]) == r["aircraft"] for x in mine)
@@ -95,6 +98,7 @@ def test_hold_policy(tmp_path, capsys):
     s = r["scripted"]
     assert s["action_fraction"] == {"decelerate": 0.0, "hold": 1.0, "accelerate": 0.0}
     assert s["speed_changes_per_aircraft"] == 0.0 and s["agent_steps"] == s["action_counts"]["hold"] > 0
+    assert s["speed_manoeuvres_per_aircraft"] == 0.0
     assert 0 <= s["score_mean"] <= 4 and s["los_pairs_per_episode"] >= 0
     assert json.loads((out / "result.json").read_text()) == r
     assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 6
@@ -222,6 +226,26 @@ def test_checkpoint_in_worker_processes(checkpoint, tmp_path, capsys):
     check_against_episodes_csv(r, tmp_path / "w")  # the two workers' episodes, gathered
 
 
+def test_speed_manoeuvres_count_runs_of_one_advisory_per_episode():
+    """Always decelerate: every step of every aircraft is a speed change, but each aircraft makes one
+    manoeuvre (a run of one advisory); alternating decelerate and hold makes every change a manoeuvre. Per
+    episode exactly, with more environments than episodes to keep (those still in flight are not counted)."""
+    from atc_torchrl.evaluation.rollout import ConstantPolicy, play
+    from atc_torchrl.sim.base import DECELERATE, HOLD
+
+    class Alternating(ConstantPolicy):
+        def forward(self, td):
+            self.action = DECELERATE if self.action == HOLD else HOLD
+            return super().forward(td)
+
+    env = make_env("A", num_envs=3, aircraft=3, compile=False, seed=5, arrival_min_s=36, arrival_max_s=60)
+    raw = play(env, ConstantPolicy(DECELERATE), 4, progress=False)
+    assert raw["speed_manoeuvres"] == raw["aircraft"] and len(raw["aircraft"]) == 4
+    assert all(c > m for c, m in zip(raw["speed_changes"], raw["speed_manoeuvres"]))
+    raw = play(env, Alternating(HOLD), 4, progress=False)
+    assert raw["speed_manoeuvres"] == raw["speed_changes"] and sum(raw["speed_changes"]) > 0
+
+
 def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog):
     import io
     import logging
@@ -287,7 +311,7 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     assert (out / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
     for m in ("greedy", "sampled"):
         for k in ("score_mean", "score_std", "los_pairs_per_episode", "action_counts", "agent_steps",
-                  "speed_changes_per_episode"):
+                  "speed_changes_per_episode", "speed_manoeuvres_per_aircraft"):
             assert resumed[m][k] == full[m][k], (m, k)
     assert not list(out.glob("partial_*"))
 

@@ -63,6 +63,7 @@ def test_all_writes_every_experiment_with_the_papers_figures(out):
     assert {(r["variant"], r["psi"]) for r in actions} == {("d2mav_a", "0.001"), ("d2mav", "0.0")}
     for r in actions:
         assert sum(float(r[a]) for a in ("decelerate", "hold", "accelerate")) == pytest.approx(1, abs=1e-3)
+        assert 0 <= float(r["speed_manoeuvres_per_aircraft"]) <= float(r["speed_changes_per_aircraft"])
 
     transfer = rows(out / "transfer" / "transfer.csv")
     assert {(r["start"], r["paper_episodes"]) for r in transfer} == {("scratch", "37172"), ("from C", "908")}

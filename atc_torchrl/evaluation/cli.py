@@ -283,6 +283,9 @@ def print_table(r: dict):
                                                  for a in ("decelerate", "hold", "accelerate")) + " %")),
         ("speed changes", each(lambda x: f"{x['speed_changes_per_aircraft']:.3f} per aircraft, "
                                          f"{x['speed_changes_per_episode']:.2f} per episode")),
+        ("manoeuvres", each(lambda x: "not counted (resumed from an older partial evaluation)"
+                            if x["speed_manoeuvres_per_aircraft"] is None
+                            else f"{x['speed_manoeuvres_per_aircraft']:.3f} per aircraft (runs of one advisory)")),
         ("run", each(lambda x: f"{x['agent_steps']} agent-steps, {x['wall_s']:.1f} s")),
         ("out", [r["out"]]),
     ]

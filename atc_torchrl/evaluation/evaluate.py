@@ -66,9 +66,12 @@ def _play_sharded(policy, cfg, episodes, num_envs, seed, workers, device, progre
         for f in futures:
             parts.append(f.result()[0])
             log.info("evaluation worker %d/%d done", len(parts), len(futures))
-    raw = {k: sum((p[k] for p in parts), []) for k, v in parts[0].items() if isinstance(v, list) and k != "actions"}
+    raw = {k: sum((p[k] for p in parts), []) for k, v in parts[0].items()
+           if isinstance(v, list) and k not in ("actions", "speed_manoeuvres")}
     raw["actions"] = [sum(p["actions"][i] for p in parts) for i in range(3)]
     raw["agent_steps"] = sum(p["agent_steps"] for p in parts)
+    counted = [p["speed_manoeuvres"] for p in parts]  # None: a shard resumed from a partial saved before them
+    raw["speed_manoeuvres"] = None if None in counted else sum(counted, [])
     raw["wall_s"] = max(time.perf_counter() - t0, *(p["wall_s"] for p in parts))  # resumed shards: their own
     return raw
 
@@ -102,6 +105,8 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
         score_fraction=round(sum(raw["score"]) / aircraft, 4),
         speed_changes_per_aircraft=round(sum(raw["speed_changes"]) / aircraft, 4),
         speed_changes_per_episode=round(sum(raw["speed_changes"]) / n, 4),
+        speed_manoeuvres_per_aircraft=(None if raw["speed_manoeuvres"] is None
+                                       else round(sum(raw["speed_manoeuvres"]) / aircraft, 4)),
         intruder_overflow_per_episode=round(sum(raw["intruder_overflow"]) / n, 4),
         episode_steps_mean=round(sum(raw["steps"]) / n, 2),
         action_counts={"decelerate": raw["actions"][0], "hold": raw["actions"][1], "accelerate": raw["actions"][2]},

@@ -48,7 +48,7 @@ class PartialEvaluation:
         self.env, self.generators = env, policy_generators(policy)
 
     def load(self) -> dict | None:
-        """Restore the generators of a matching saved evaluation -> its state (stats lists, actions,
+        """Restore the generators of a matching saved evaluation -> its state (stats lists, manoeuvres, actions,
         agent_steps, wall_s), or None to start over (no file, another evaluation's, or unreadable)."""
         if not self.path.is_file():
             return None
@@ -73,10 +73,12 @@ class PartialEvaluation:
         log.info("%s %d episodes (%s)", RESUMED, len(saved["stats"]["score"]), self.path)
         return saved
 
-    def save(self, stats: dict, actions: torch.Tensor, agent_steps: int, wall_s: float, env_rng: torch.Tensor):
+    def save(self, stats: dict, manoeuvres: list | None, actions: torch.Tensor, agent_steps: int, wall_s: float,
+             env_rng: torch.Tensor):
         """After a finished episode; env_rng: the traffic generator's state before the step that ended it."""
         tmp = self.path.with_name(self.path.name + ".tmp")
-        torch.save({"fingerprint": self.fingerprint, "stats": stats, "actions": actions.tolist(),
+        torch.save({"fingerprint": self.fingerprint, "stats": stats, "manoeuvres": manoeuvres,
+                    "actions": actions.tolist(),
                     "agent_steps": agent_steps, "wall_s": wall_s, "env_rng": env_rng,
                     "policy_rng": [g.get_state() for g in self.generators]}, tmp)
         os.replace(tmp, self.path)  # a stop mid-write keeps the previous file

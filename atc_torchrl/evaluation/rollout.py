@@ -11,6 +11,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm import tqdm
 
+from atc_torchrl.sim.base import HOLD
+
 log = logging.getLogger("atc_torchrl")
 PROGRESS_S = 60.0  # without a progress bar: a line every PROGRESS_S seconds (long BlueSky evaluations)
 PROGRESS_LINE = re.compile(r": \d+ / \d+ episodes, \d+ s$")  # the end of those lines (experiments pass them on)
@@ -35,6 +37,9 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     """Run until `episodes` episodes have finished; episodes are ordered by the step they end at, ties by
     environment index (the paper's convention for rolling scores). Returns per-episode stats as lists,
     the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
+    Also per episode, "speed_manoeuvres": runs of one non-hold advisory (decelerate for four steps, then hold,
+    is one manoeuvre: the clearances a controller would give; the environment's speed_changes counts four);
+    None when resumed from a partial evaluation saved before they were counted.
     progress=False: no bar, a log line every PROGRESS_S seconds instead. partial: a PartialEvaluation
     (evaluation/partial.py; one episode stream only) saved after every finished episode and resumed from.
     """
@@ -50,6 +55,11 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     taken = torch.full((env.batch_size[0],), len(done_stats["score"]), dtype=torch.long)
     actions = torch.tensor(saved["actions"] if saved else [0, 0, 0], dtype=torch.long)
     agent_steps, before = (saved["agent_steps"], saved["wall_s"]) if saved else (0, 0.0)
+    manoeuvres = (list(saved["manoeuvres"]) if saved.get("manoeuvres") is not None else None) if saved else []
+    # Each slot's previous advisory, HOLD while the slot is empty (a slot holds one aircraft for an episode;
+    # an environment that starts a new episode starts from HOLD everywhere).
+    prev = torch.full_like(td.get(("agents", "mask")), HOLD, dtype=torch.long)
+    runs = torch.zeros(env.batch_size[0], dtype=torch.long)  # each environment's manoeuvres this episode
     t0 = shown = time.perf_counter()
     bar = tqdm(total=episodes, initial=len(done_stats["score"]), desc=desc, disable=not progress, leave=False,
                mininterval=1.0, position=position)
@@ -57,19 +67,25 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
         td = policy(td)
         mask = td.get(("agents", "mask"))
         agent_steps += int(mask.sum())
-        actions += torch.bincount(td.get(("agents", "action"))[mask].flatten().cpu(), minlength=3)
+        action = td.get(("agents", "action"))
+        actions += torch.bincount(action[mask].flatten().cpu(), minlength=3)
+        runs += (mask & (action != HOLD) & (action != prev)).sum(-1).cpu()
+        prev = torch.where(mask, action, HOLD)
         rng = env.rng.get_state() if partial is not None else None  # the draw of the episode after this one
         out, td = env.step_and_maybe_reset(td)
-        done = out.get(("next", "done")).squeeze(-1).cpu()
-        done &= taken < quota
+        ended = out.get(("next", "done")).squeeze(-1).cpu()
+        done = ended & (taken < quota)
         taken += done
         if done.any():
             stats = out.get(("next", "stats"))[done]
             for k in keys:
                 done_stats[k] += stats.get(k).tolist()
+            if manoeuvres is not None:
+                manoeuvres += runs[done].tolist()
             bar.update(int(done.sum()))
             if partial is not None:
-                partial.save(done_stats, actions, agent_steps, before + time.perf_counter() - t0, rng)
+                partial.save(done_stats, manoeuvres, actions, agent_steps, before + time.perf_counter() - t0, rng)
+        runs[ended], prev[ended.to(prev.device)] = 0, HOLD
         if not progress and time.perf_counter() - shown >= PROGRESS_S:
             shown = time.perf_counter()
             log.info("%s: %d / %d episodes, %.0f s", desc, min(len(done_stats["score"]), episodes), episodes,
@@ -78,6 +94,7 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     wall = before + time.perf_counter() - t0
     return {
         **{k: v[:episodes] for k, v in done_stats.items()},
+        "speed_manoeuvres": manoeuvres[:episodes] if manoeuvres is not None else None,
         "actions": actions.tolist(),
         "agent_steps": agent_steps,
         "wall_s": wall,

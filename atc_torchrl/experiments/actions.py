@@ -45,15 +45,19 @@ def report(opts: Options):
                     s = r[mode] if r else None
                     frac = s["action_fraction"] if s else {a: None for a in ACTIONS}
                     per_aircraft = s["speed_changes_per_aircraft"] if s else None
+                    manoeuvres = s.get("speed_manoeuvres_per_aircraft") if s else None  # older evaluations: none
                     rows.append({"case": case, "seed": seed, "variant": variant, "psi": opts.psi(variant),
                                  "mode": mode, **{a: frac[a] for a in ACTIONS},
                                  "speed_changes_per_aircraft": per_aircraft,
                                  "speed_changes_per_episode": s["speed_changes_per_episode"] if s else None,
+                                 "speed_manoeuvres_per_aircraft": manoeuvres,
                                  "score_mean": s["score_mean"] if s else None})
                     name = labelled(opts, job, PAPER_NAME[variant])
                     table.append([case, seed, name, f"{opts.psi(variant):g}", mode,
                                   *(f"{100 * frac[a]:.1f}" if s else None for a in ACTIONS),
-                                  f"{per_aircraft:.3f}" if s else None, f"{s['score_mean']:.2f}" if s else None])
+                                  f"{per_aircraft:.3f}" if s else None,
+                                  f"{manoeuvres:.3f}" if manoeuvres is not None else "not counted" if s else None,
+                                  f"{s['score_mean']:.2f}" if s else None])
                     changes[f"{PAPER_NAME[variant]} {mode}"].append(per_aircraft)
                     if mode == "sampled":
                         for a in ACTIONS:
@@ -61,9 +65,11 @@ def report(opts: Options):
     png = bars_png(d / "actions.png", groups, changes, "speed changes per aircraft",
                    "speed changes per aircraft (case, seed)", stacked=fractions, stacked_title="sampled actions")
     header = ["case", "seed", "variant", "psi", "mode", "decelerate %", "hold %", "accelerate %",
-              "speed changes / aircraft", "score"]
+              "speed changes / aircraft", "manoeuvres / aircraft", "score"]
     notes = ["- Fractions of the active aircraft's actions over the evaluation episodes; a speed change is an "
-             "action other than hold (counted by the environment per episode).",
+             "action other than hold (counted by the environment per episode, the paper's R(a)); a manoeuvre is a run of "
+             "one such advisory (decelerate for four steps, then hold: four speed changes, one manoeuvre), the "
+             "clearances a controller would give. \"not counted\": an evaluation made before manoeuvres were.",
              f"- D2MAV-A trained with psi = {opts.psi('d2mav_a'):g}, D2MAV with psi = {opts.psi_baselines:g} "
              "(the paper: D2MAV had no speed-change penalty).",
              "- paper: its Figure \"Distribution of actions\" (bars, no numbers published) shows D2MAV-A holding "
