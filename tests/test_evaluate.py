@@ -363,3 +363,16 @@ def test_a_mix_of_sectors_is_summarised_per_sector(tmp_path, capsys):
         if mine:
             assert v["score_mean"] == pytest.approx(np.mean(mine), abs=1e-4)
     assert "score by sector" in err
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "policies").glob("*.pt")), ids=lambda p: p.name)
+def test_every_shipped_policy_loads_and_acts(path):
+    """Each file in policies/ still loads with this code (weights-only, its own config) and acts in its
+    case's environment: a change to the networks or the checkpoint format cannot silently break them."""
+    payload = load_checkpoint(path)
+    net, cfg = network_from_checkpoint(payload, path)
+    assert not {"optim", "rng", "env"} & set(payload)  # shipped: weights, config and record only
+    env = make_env(cfg.env.case, num_envs=2, aircraft=4, compile=False, seed=0)
+    td = LogitsPolicy(net.eval(), greedy=True)(env.reset())
+    action = td.get(("agents", "action"))
+    assert action.shape == td.get(("agents", "mask")).shape and int(action.max()) <= 2
