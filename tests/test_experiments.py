@@ -66,7 +66,10 @@ def test_all_writes_every_experiment_with_the_papers_figures(out):
         assert 0 <= float(r["speed_manoeuvres_per_aircraft"]) <= float(r["speed_changes_per_aircraft"])
 
     transfer = rows(out / "transfer" / "transfer.csv")
-    assert {(r["start"], r["paper_episodes"]) for r in transfer} == {("scratch", "37172"), ("from C", "908")}
+    assert {(r["start"], r["paper_episodes"]) for r in transfer} == {("scratch", "37172"), ("from C", "908"),
+                                                                     ("from C, lr 3e-4", "908")}
+    tuned = json.loads((out / "runs" / "d2mav_a_D_s0_fromC_lr3e-4" / "result.json").read_text())
+    assert "algo.lr=3e-4" in tuned["job"]["overrides"] and tuned["job"]["after"] == "d2mav_a_C_s0"
     init = json.loads((out / "runs" / "d2mav_a_D_s0_fromC" / "result.json").read_text())
     assert init["job"]["after"] == "d2mav_a_C_s0"
     assert "initialised the network from" in (out / "runs" / "d2mav_a_D_s0_fromC" / "train.log").read_text()
@@ -169,7 +172,7 @@ def test_list_prints_each_experiment_its_budget_and_progress(out, capsys):
     text = capsys.readouterr().out
     for name in EXPERIMENTS:
         assert f"{name} " in text and str(out / name / f"{name}.md") in text
-    assert "budget tiny" in text and "3 jobs (3 done)" in text  # transfer: C, D from scratch, D from C
+    assert "budget tiny" in text and "4 jobs (4 done)" in text  # transfer: C, D from scratch, D from C twice
 
 
 def test_a_transfer_job_resumes_from_its_own_last_checkpoint(out, caplog):

@@ -56,8 +56,10 @@ def run_dir(out: Path, name: str) -> Path:
     return Path(out) / "runs" / name
 
 
-def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "", init_from: "Job | None" = None) -> Job:
-    """The job of a variant on a case, trained as the paper trained it (baselines: psi = opts.psi_baselines)."""
+def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "", init_from: "Job | None" = None,
+                 extra: tuple[str, ...] = ()) -> Job:
+    """The job of a variant on a case, trained as the paper trained it (baselines: psi = opts.psi_baselines);
+    `extra`: overrides of its own (give it a `tag` too: they make another job)."""
     b = opts.budget
     psi = opts.psi(variant)
     overrides = [f"+case={case}", f"model={variant}", f"seed={seed}", f"env.aircraft={b.aircraft}",
@@ -67,6 +69,7 @@ def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "
         overrides.append(f"env.reward.psi={psi:g}")
         if psi != 0:  # not the paper's setting: a folder of its own
             tag = "_".join(filter(None, [tag, f"psi{psi:g}"]))
+    overrides += extra
     if init_from is not None:
         overrides.append(f"init_from={run_dir(opts.out, init_from.name) / 'checkpoints' / 'last.pt'}")
     return Job(variant, case, seed, tuple(overrides), tag, init_from.name if init_from else None)

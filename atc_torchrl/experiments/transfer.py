@@ -8,6 +8,10 @@ from atc_torchrl.experiments.jobs import Job, job_result, status_text, training_
 from atc_torchrl.experiments.report import curves_png, folder, md_table, paper, write_outputs
 
 NAME = "transfer"
+# Fine-tuning at a lower learning rate than training from scratch (1e-3; the paper: 1e-4 throughout): at 1e-3
+# the fresh optimiser knocks the transferred policy down in its first updates and, while sector A is relearned,
+# costs B and C what they had (RESULTS.md, "Transfer"); 3e-4 keeps them.
+FINE_TUNE_LR = "3e-4"  # as written in the override and the job folder
 TITLE = "Transfer to case D: from case C's weights against from scratch"
 
 
@@ -21,6 +25,8 @@ def _jobs(opts: Options, seed: int) -> dict[str, Job]:
     # from C before scratch: the short transfer run reports first, the long scratch run resumes later
     return {"source": source,
             "from C": training_job(opts, "d2mav_a", "D", seed, tag="fromC", init_from=source),
+            f"from C, lr {FINE_TUNE_LR}": training_job(opts, "d2mav_a", "D", seed, tag=f"fromC_lr{FINE_TUNE_LR}",
+                                                        init_from=source, extra=(f"algo.lr={FINE_TUNE_LR}",)),
             "scratch": training_job(opts, "d2mav_a", "D", seed)}
 
 
@@ -35,7 +41,8 @@ def evals(opts: Options) -> list:
 def report(opts: Options):
     b, d = opts.budget, folder(opts, NAME)
     published = paper()["transfer_case_D"]
-    theirs = {"scratch": published["scratch"], "from C": published["transfer_from_C"]}
+    theirs = {"scratch": published["scratch"], "from C": published["transfer_from_C"],
+              f"from C, lr {FINE_TUNE_LR}": published["transfer_from_C"]}
     rows, table, figures, commands = [], [], [], []
     for seed in opts.seeds:
         curves, marks = {}, {}
@@ -57,6 +64,7 @@ def report(opts: Options):
         figures += [f"![seed {seed}]({png.name})", ""]
     notes = ["- D2MAV-A on case D (each episode flies one of the sectors A, B, C). \"from C\": the network starts "
              "from case C's final weights (init_from=, a fresh optimiser and counters), \"scratch\": from a "
-             "random initialisation; the same budget and convergence rule.", ""]
+             "random initialisation; the same budget and convergence rule. \"from C, lr "
+             f"{FINE_TUNE_LR}\": fine-tuned at that learning rate (the others at the default 1e-3).", ""]
     header = ["start", "seed", "converged at episode (ours)", "training time", "paper"]
     return write_outputs(opts, NAME, TITLE, rows, [*notes, md_table(header, table), "", *figures], commands)
