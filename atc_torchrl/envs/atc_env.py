@@ -35,6 +35,11 @@ STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", 
 STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entered", "left", "los", "success",
               "los_pairs", "speed_changes", "intruder_overflow")
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
+# Keeping freed memory in the heap pays where a step's outputs are tens of MB (measured at E = 1024; glibc's own
+# adaptive thresholds already reuse the ~1 MB blocks of E = 30). It costs the whole process: a training
+# run's update then fragments the heap for good (D2MAV's LSTM update at E = 30: 7 GB after 15 iterations and
+# 13.5 GB, OOM-killed, after 1,200 episodes, against 2.4 GB with glibc's defaults).
+RETAIN_MIN_ENVS = 512
 _new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
 
 
@@ -108,7 +113,7 @@ class ATCEnv(EnvBase):
         # width; resets of some episodes observe those alone (any count of them: dynamic shapes).
         compile_ = self.sim.compilable and (cfg.compile is True or (cfg.compile == "auto" and num_envs >= 16))
         self.compiled = compile_
-        if compile_:  # batched steps allocate tens of MB each: reuse freed blocks, do not page-fault them in again
+        if compile_ and num_envs >= RETAIN_MIN_ENVS:  # steps allocate tens of MB each: reuse the freed blocks
             retain_freed_memory()
 
         def wrap(method, dynamic=False):

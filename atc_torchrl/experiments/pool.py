@@ -1,4 +1,4 @@
-"""Run tasks (training jobs, evaluations) one at a time in this process or in spawned worker processes.
+"""Run tasks (training jobs, evaluations) one at a time in this process or each in a spawned process of its own.
 
 Each task is one line when it starts (the task's own log) and one when it ends: done with its summary, or
 failed with the reason; a failure never stops the others. A task may wait for another (`after`): it starts
@@ -11,9 +11,9 @@ command ends when they have stopped; a second one stops them at once.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import logging
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import signal
 from dataclasses import dataclass
@@ -85,43 +85,84 @@ def execute(tasks: list, workers: int, call: Callable, after: Callable, ok: dict
                     outcome = _failure(t.name, exc)
                 _report(outcome, ok)
         return ok
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
-        running = {}
-        try:
-            while pending or running:
-                # Submit only what a free worker starts now: a task waiting in the pool's queue would still
-                # start after a Ctrl-C (the pool cannot cancel what it has queued).
-                for t in ready()[:max(0, workers - len(running))]:
-                    pending.remove(t)
-                    fn, args = call(t)
-                    running[pool.submit(fn, *args)] = t
-                if not running:
-                    break
-                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                for f in done:
-                    t = running.pop(f)
+    # One spawned process per task rather than a ProcessPoolExecutor: a pool whose worker dies (the kernel's
+    # OOM killer, a segfault) is broken, and it terminates every other running task with it.
+    ctx = mp.get_context("spawn")
+    running: dict = {}  # task name -> (process, the end of its pipe, task)
+    try:
+        while pending or running:
+            # Start only what a free slot runs now: a task queued ahead would still start after a Ctrl-C.
+            for t in ready()[:max(0, workers - len(running))]:
+                pending.remove(t)
+                fn, args = call(t)
+                receive, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_run_task, args=(send, fn, args), name=f"task-{t.name}")
+                proc.start()
+                send.close()  # the child holds the other end
+                running[t.name] = (proc, receive, t)
+            if not running:
+                break
+            # The pipe (a result, or EOF) and the process's end: a child blocked sending a large result
+            # is read here rather than waited for.
+            woke = set(mp.connection.wait([x for proc, receive, _ in running.values()
+                                           for x in (receive, proc.sentinel)]))
+            for name, (proc, receive, t) in list(running.items()):
+                if receive not in woke and proc.sentinel not in woke:
+                    continue
+                result = None
+                if receive.poll():
                     try:
-                        outcome = f.result()
-                    except Exception as exc:  # noqa: BLE001 - a worker's exception or a dead worker
-                        outcome = _failure(t.name, exc)
-                    _report(outcome, ok)
-        except BaseException as exc:
-            _stop(pool, getattr(exc, "signum", signal.SIGINT))
-            raise
+                        result = receive.recv()
+                    except EOFError:  # it died before sending anything
+                        pass
+                proc.join()
+                receive.close()
+                del running[name]
+                if isinstance(result, BaseException):
+                    result = _failure(t.name, result)  # Interrupted / KeyboardInterrupt: raised on here
+                _report(result or Outcome(t.name, False, _death(proc.exitcode)), ok)
+    except BaseException as exc:
+        _stop([proc for proc, _, _ in running.values()], getattr(exc, "signum", signal.SIGINT))
+        raise
     return ok
 
 
-def _stop(pool: cf.ProcessPoolExecutor, signum: int):
-    """Pass the signal on to every worker (a training run saves last.pt and stops), wait for them; another
-    Ctrl-C meanwhile passes on a second signal, which stops them at once."""
+def _run_task(send, fn, args):
+    """A task's process: its Outcome, or the exception it raised, goes back through the pipe."""
+    _init_worker()
+    try:
+        result = fn(*args)
+    except BaseException as exc:  # noqa: BLE001 - the parent decides (a failure, or a stop to pass on)
+        result = exc
+    try:
+        send.send(result)
+    except Exception as exc:  # noqa: BLE001 - an exception that does not pickle: its text
+        send.send(RuntimeError(f"{type(result).__name__}: {result} (and {type(exc).__name__} sending it)"))
+    send.close()
+
+
+def _death(exitcode: int | None) -> str:
+    """Why a task's process ended without a result."""
+    if exitcode is not None and exitcode < 0:
+        name = signal.Signals(-exitcode).name if -exitcode in signal.valid_signals() else str(-exitcode)
+        hint = " (the kernel's OOM killer sends it when memory runs out)" if exitcode == -signal.SIGKILL else ""
+        return f"its process was killed by {name}{hint}; rerun the command to resume it"
+    return f"its process ended with exit code {exitcode} and no result; rerun the command to resume it"
+
+
+def _stop(procs: list, signum: int):
+    """Pass the signal on to every running task (a training run saves last.pt and stops), wait for them;
+    another Ctrl-C meanwhile passes on a second signal, which stops them at once."""
     while True:
-        for proc in mp.active_children():  # the pool's live workers (this process starts no others)
-            try:
-                os.kill(proc.pid, signum)
-            except ProcessLookupError:
-                pass
+        for proc in procs:
+            if proc.is_alive():
+                try:
+                    os.kill(proc.pid, signum)
+                except ProcessLookupError:
+                    pass
         try:
-            pool.shutdown(wait=True, cancel_futures=True)
+            for proc in procs:
+                proc.join()
             return
         except KeyboardInterrupt:
             signum = signal.SIGINT

@@ -4,7 +4,8 @@ A compiled step allocates its outputs afresh every call (tens of MB at E = 1024)
 to the kernel (mmap above its threshold, heap trimming below), so every step page-faults them in again:
 measured ~6,500 page faults and ~13 ms of system time per observation at E = 1024, a third of its CPU time.
 Raising the thresholds keeps them in the heap (~270 faults, ~1 ms); the cost is that freed memory stays
-with the process (it is reused by the next step).
+with the process, and a process that also trains fragments its heap for good (envs/atc_env.py applies it
+to large batches only, RETAIN_MIN_ENVS).
 """
 
 from __future__ import annotations
