@@ -35,10 +35,12 @@ STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", 
 STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entered", "left", "los", "success",
               "los_pairs", "speed_changes", "intruder_overflow")
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
-# Keeping freed memory in the heap pays where a step's outputs are tens of MB (measured at E = 1024; glibc's own
-# adaptive thresholds already reuse the ~1 MB blocks of E = 30). It costs the whole process: a training
-# run's update then fragments the heap for good (D2MAV's LSTM update at E = 30: 7 GB after 15 iterations and
-# 13.5 GB, OOM-killed, after 1,200 episodes, against 2.4 GB with glibc's defaults).
+# Keeping freed memory in the heap pays a little for large batches (compiled steps, case A, one thread: 732
+# page faults and 1.5 ms system time per step of ~31 ms CPU at E = 1024, 18 and 0.05 ms kept; 140 and 0.3 ms
+# at E = 256) and nothing at E = 30 (1 fault per step either way: glibc's adaptive thresholds reuse the
+# blocks). It costs the whole process: a training run's update then fragments the heap for good (D2MAV's
+# LSTM update at E = 30: 7 GB after 15 iterations, 13.5 GB and OOM-killed after 1,200 episodes, against
+# 2.4 GB with glibc's defaults; VmRSS of the training process). `python scripts/heap_faults.py`, 2-core Xeon.
 RETAIN_MIN_ENVS = 512
 _new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
 
