@@ -828,3 +828,16 @@ def test_observe_is_the_current_observation_without_side_effects():
     for key in ("observation", "intruders", "intruder_mask", "mask", "position"):
         assert torch.equal(obs["agents", key], td["agents", key]), key
     assert torch.equal(env.state["intruder_overflow"], overflow)  # nothing counted twice
+
+
+def test_freed_memory_is_kept_in_the_heap_only_for_large_batches(monkeypatch):
+    """The heap setting is per process and costs a training process its memory (the update fragments the
+    kept heap: an LSTM run grew to 13.5 GB): a 30-episode batch leaves glibc's defaults alone."""
+    import atc_torchrl.envs.atc_env as atc_env
+
+    calls = []
+    monkeypatch.setattr(atc_env, "retain_freed_memory", lambda: calls.append(True))
+    atc_env.make_env("A", num_envs=30, aircraft=4, compile=True)
+    assert not calls
+    atc_env.make_env("A", num_envs=atc_env.RETAIN_MIN_ENVS, aircraft=4, compile=True)
+    assert calls == [True]
