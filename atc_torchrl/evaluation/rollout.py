@@ -55,7 +55,7 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     taken = torch.full((env.batch_size[0],), len(done_stats["score"]), dtype=torch.long)
     actions = torch.tensor(saved["actions"] if saved else [0, 0, 0], dtype=torch.long)
     agent_steps, before = (saved["agent_steps"], saved["wall_s"]) if saved else (0, 0.0)
-    manoeuvres = (list(saved["manoeuvres"]) if saved.get("manoeuvres") is not None else None) if saved else []
+    manoeuvres = saved.get("manoeuvres") if saved else []  # None: a partial saved before they were counted
     # Each slot's previous advisory, HOLD while the slot is empty (a slot holds one aircraft for an episode;
     # an environment that starts a new episode starts from HOLD everywhere).
     prev = torch.full_like(td.get(("agents", "mask")), HOLD, dtype=torch.long)

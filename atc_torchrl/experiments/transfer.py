@@ -41,8 +41,6 @@ def evals(opts: Options) -> list:
 def report(opts: Options):
     b, d = opts.budget, folder(opts, NAME)
     published = paper()["transfer_case_D"]
-    theirs = {"scratch": published["scratch"], "from C": published["transfer_from_C"],
-              f"from C, lr {FINE_TUNE_LR}": published["transfer_from_C"]}
     rows, table, figures, commands = [], [], [], []
     for seed in opts.seeds:
         curves, marks = {}, {}
@@ -51,12 +49,13 @@ def report(opts: Options):
             if key == "source":
                 continue
             r = job_result(opts.out, job)
+            paper_n = published["scratch" if key == "scratch" else "transfer_from_C"]  # both from-C jobs: 908
             rows.append({"start": key, "seed": seed, "budget_episodes": b.episodes["D"],
                          "episodes": (r or {}).get("episodes"), "converged_at_episode": (r or {}).get("converged_at_episode"),
                          "score_rolling": (r or {}).get("score_rolling"), "wall_s": (r or {}).get("wall_s"),
-                         "paper_episodes": theirs[key]})
+                         "paper_episodes": paper_n})
             table.append([key, seed, status_text(opts, job), f"{(r or {}).get('wall_s', 0):,.0f} s" if r else None,
-                          f"{theirs[key]:,}"])
+                          f"{paper_n:,}"])
             curves[f"{key} s{seed}"] = training_scores(opts.out, job)
             marks[f"{key} s{seed}"] = (r or {}).get("converged_at_episode")
         png = curves_png(d / f"curves_s{seed}.png", curves, b.window, b.aircraft,
