@@ -5,6 +5,7 @@ bad input is one line and exit 2; a shipped policy loads in the evaluation."""
 import csv
 import json
 import logging
+import shutil
 
 import pytest
 import torch
@@ -103,6 +104,25 @@ def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, caplog):
     assert after["iterations"] == before["iterations"] + 1 and after["episodes"] >= before["episodes"]
     stamp = json.loads((out / "evals" / "d2mav_A_s0_last_project" / "args.json").read_text())
     assert stamp["source_iterations"] == after["iterations"]  # its evaluation was played again on the new weights
+
+
+def test_a_moved_output_folder_keeps_its_evaluations(out, tmp_path, monkeypatch, caplog):
+    """Another clone, or the default relative experiments/: the evaluations made under the old path stay current
+    (none runs again) and the report finds them."""
+    shutil.copytree(out, tmp_path / "moved")
+    monkeypatch.chdir(tmp_path)
+    log = logging.getLogger("atc_torchrl")
+    log.addHandler(caplog.handler)
+    try:
+        assert main(["performance", *ARGS, "--out", "moved", "--no-train"]) == 0
+    finally:
+        log.removeHandler(caplog.handler)
+    assert "evaluations to run" not in caplog.text
+    ours = lambda folder: [(r["policy"], r["convention"], r["mode"], r["score_mean"])  # noqa: E731
+                           for r in rows(folder / "performance" / "performance.csv")]
+    assert ours(tmp_path / "moved") == ours(out) and all(r[3] != "" for r in ours(out))
+    assert "checkpoint=moved/runs/d2mav_a_A_s0/checkpoints/last.pt" in (tmp_path / "moved" / "performance" /
+                                                                         "performance.md").read_text()
 
 
 @pytest.mark.parametrize("argv, says", [

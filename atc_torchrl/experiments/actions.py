@@ -33,6 +33,7 @@ def report(opts: Options):
     rows, table, commands = [], [], []
     groups = [f"{c} s{s}" for c in opts.cases for s in opts.seeds]
     changes = {f"{PAPER_NAME[v]} {m}": [] for v in VARIANTS for m in MODES}
+    manoeuvre_bars = {label: [] for label in changes}
     fractions = {PAPER_NAME[v]: {a: [] for a in ACTIONS} for v in VARIANTS}  # sampled mode
     for case in opts.cases:
         for seed in opts.seeds:
@@ -59,11 +60,14 @@ def report(opts: Options):
                                   f"{manoeuvres:.3f}" if manoeuvres is not None else "not counted" if s else None,
                                   f"{s['score_mean']:.2f}" if s else None])
                     changes[f"{PAPER_NAME[variant]} {mode}"].append(per_aircraft)
+                    manoeuvre_bars[f"{PAPER_NAME[variant]} {mode}"].append(manoeuvres)
                     if mode == "sampled":
                         for a in ACTIONS:
                             fractions[PAPER_NAME[variant]][a].append(frac[a])
-    png = bars_png(d / "actions.png", groups, changes, "speed changes per aircraft",
-                   "speed changes per aircraft (case, seed)", stacked=fractions, stacked_title="sampled actions")
+    png = bars_png(d / "actions.png", groups,
+                   [{"bars": changes, "ylabel": "speed changes per aircraft", "title": "speed changes (case, seed)"},
+                    {"bars": manoeuvre_bars, "ylabel": "manoeuvres per aircraft", "title": "manoeuvres (case, seed)"}],
+                   stacked=fractions, stacked_title="sampled actions")
     header = ["case", "seed", "variant", "psi", "mode", "decelerate %", "hold %", "accelerate %",
               "speed changes / aircraft", "manoeuvres / aircraft", "score"]
     notes = ["- Fractions of the active aircraft's actions over the evaluation episodes; a speed change is an "
@@ -74,6 +78,7 @@ def report(opts: Options):
              "(the paper: D2MAV had no speed-change penalty).",
              "- paper: its Figure \"Distribution of actions\" (bars, no numbers published) shows D2MAV-A holding "
              "far more often than D2MAV on every case, \"without sacrificing performance\".",
-             "- Figure: speed changes per aircraft (left), sampled-mode action fractions (right).", ""]
+             "- Figure: speed changes per aircraft (left), manoeuvres per aircraft (middle), sampled-mode action "
+             "fractions (right).", ""]
     return write_outputs(opts, NAME, TITLE, rows, [*notes, md_table(header, table), "", f"![actions]({png.name})"],
                          commands)

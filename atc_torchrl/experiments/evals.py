@@ -11,6 +11,7 @@ import contextlib
 import importlib.util
 import io
 import logging
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,19 +92,31 @@ def scripted_policies(bluesky: bool) -> list[str]:
     return [p for p in cli.SCRIPTED if bluesky or p != "mvp"]
 
 
+# A checkpoint of the output folder, from its runs/ folder on (the greedy .*/ takes the last runs/ in the path)
+_RUN_CHECKPOINT = re.compile(r"^checkpoint=(?:.*/)?(runs/[^/]+/checkpoints/[^/]+\.pt)$")
+
+
+def _portable(argv) -> list[str]:
+    """argv with a run's checkpoint named from the output folder (<out>/runs/...): the folder may be another
+    clone's or moved, or given as a relative path (the default experiments/), and its evaluations stay current.
+    Older args.json files hold absolute paths: they are read through this as well."""
+    return [_RUN_CHECKPOINT.sub(r"checkpoint=<out>/\1", a) for a in argv]
+
+
 def _stamp(out: Path, ev: Eval) -> dict:
     """What the cached result must match: the arguments, and the trained iteration of the source checkpoint."""
     iterations = None
     if ev.source is not None:
         r = load_result(run_dir(out, ev.source) / "result.json") or {}
         iterations = r.get("iterations")
-    return {"argv": list(ev.argv), "source_iterations": iterations}
+    return {"argv": _portable(ev.argv), "source_iterations": iterations}
 
 
 def eval_result(out: Path, ev: Eval) -> dict | None:
     """The evaluation's result.json when it is current, else None."""
     d = eval_dir(out, ev.label)
-    if load_result(d / "args.json") != _stamp(out, ev):
+    recorded = load_result(d / "args.json")
+    if recorded is None or {**recorded, "argv": _portable(recorded.get("argv", []))} != _stamp(out, ev):
         return None
     return load_result(d / "result.json")
 

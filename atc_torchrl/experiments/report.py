@@ -131,24 +131,27 @@ def lines_png(path: Path, panels: list[dict], title: str) -> Path:
     return _save(fig, axes[0][-1], path)
 
 
-def bars_png(path: Path, groups: list[str], bars: dict, ylabel: str, title: str, stacked: dict | None = None,
+def bars_png(path: Path, groups: list[str], panels: list[dict], stacked: dict | None = None,
              stacked_title: str = "action fractions") -> Path:
-    """Grouped bars: groups along x, bars: label -> one value per group. stacked: a second panel, label ->
-    {segment: values per group}, drawn as stacked bars (e.g. action fractions)."""
+    """Grouped bars, side-by-side panels: groups along x; each panel: bars (label -> one value per group),
+    ylabel and title. stacked: a last panel, label -> {segment: values per group}, drawn as stacked bars
+    (e.g. action fractions)."""
     import numpy as np
 
     plt = _plt()
-    panels = 2 if stacked else 1
-    fig, axes = plt.subplots(1, panels, figsize=(6 * panels, 4), squeeze=False)
+    count = len(panels) + bool(stacked)
+    fig, axes = plt.subplots(1, count, figsize=(6 * count, 4), squeeze=False)
     x = np.arange(len(groups))
-    width = 0.8 / max(len(bars), 1)
-    ax = axes[0, 0]
-    for i, (label, values) in enumerate(bars.items()):
-        ax.bar(x + i * width, [np.nan if v is None else v for v in values], width, label=label)
-    ax.set_xticks(x + width * (len(bars) - 1) / 2, groups)
-    ax.set(ylabel=ylabel, title=title)
+    for ax, panel in zip(axes[0], panels):
+        bars = panel["bars"]
+        width = 0.8 / max(len(bars), 1)
+        for i, (label, values) in enumerate(bars.items()):
+            ax.bar(x + i * width, [np.nan if v is None else v for v in values], width, label=label)
+        ax.set_xticks(x + width * (len(bars) - 1) / 2, groups)
+        ax.set(ylabel=panel["ylabel"], title=panel["title"])
+        ax.legend(fontsize=8)
     if stacked:
-        ax = axes[0, 1]
+        ax = axes[0, -1]
         width = 0.8 / max(len(stacked), 1)
         for i, (label, segments) in enumerate(stacked.items()):
             bottom = np.zeros(len(groups))
@@ -161,5 +164,4 @@ def bars_png(path: Path, groups: list[str], bars: dict, ylabel: str, title: str,
         names = " | ".join(f"{k}{'' if i == 0 else ' (hatched)'}" for i, k in enumerate(stacked))
         ax.set(ylabel="fraction of actions", title=f"{stacked_title}: {names}")
         ax.set_ylim(0, 1)
-        ax.legend(fontsize=8)
-    return _save(fig, axes[0, 0], path)
+    return _save(fig, axes[0, -1], path)
