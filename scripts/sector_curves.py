@@ -39,7 +39,7 @@ def main() -> None:
             series[label] = ([episodes[s] for s in steps], [values[s] for s in steps])
         panels.append({"series": series, "xlabel": f"training episode ({run.name})",
                        "ylabel": "rolling score (each sector: its last 150)", "ylim": (20, 30.2)})
-    print(lines_png(args.out, panels, "case D: each sector's rolling training score"))
+    print(lines_png(args.out, panels, "case D: each sector's rolling training score", columns=3))
 
 
 if __name__ == "__main__":

@@ -115,20 +115,24 @@ def curves_png(path: Path, curves: dict, window: int, optimum: float, title: str
     return _save(fig, ax, path, "lower right")
 
 
-def lines_png(path: Path, panels: list[dict], title: str) -> Path:
-    """Side-by-side panels of lines; each panel: series (label -> (xs, ys); labels ending in 'sampled' are
-    dashed), xlabel, ylabel and optionally ylim."""
+def lines_png(path: Path, panels: list[dict], title: str, columns: int | None = None) -> Path:
+    """Panels of lines, `columns` to a row (default: all in one row); each panel: series (label -> (xs, ys);
+    labels ending in 'sampled' are dashed), xlabel, ylabel and optionally ylim."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
-    for ax, panel in zip(axes[0], panels):
+    columns = min(columns or len(panels), len(panels))
+    rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(6 * columns, 4 * rows), squeeze=False)
+    for ax, panel in zip(axes.flat, panels):
         for label, (xs, ys) in panel["series"].items():
             ax.plot(xs, ys, marker="o", ms=3, ls="--" if label.endswith("sampled") else "-", label=label)
         ax.set(xlabel=panel["xlabel"], ylabel=panel["ylabel"])
         if panel.get("ylim"):
             ax.set_ylim(*panel["ylim"])
         ax.legend(loc="best", fontsize=8)
+    for ax in axes.flat[len(panels):]:
+        ax.set_axis_off()
     fig.suptitle(title)
-    return _save(fig, axes[0][-1], path)
+    return _save(fig, axes.flat[len(panels) - 1], path)
 
 
 def bars_png(path: Path, groups: list[str], panels: list[dict], stacked: dict | None = None,
