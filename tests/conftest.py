@@ -2,7 +2,19 @@
 
 import logging
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # check_env_specs logs a success line at INFO
+
+
+@pytest.fixture
+def project_log(caplog, monkeypatch):
+    """caplog listening to the project's logger for the whole test, at INFO: that logger does not propagate
+    (utils/report.py gives it a stderr handler of its own), so caplog's root handler never sees it."""
+    log = logging.getLogger("atc_torchrl")
+    monkeypatch.setattr(log, "level", logging.INFO)
+    log.addHandler(caplog.handler)
+    yield caplog
+    log.removeHandler(caplog.handler)

@@ -246,9 +246,8 @@ def test_speed_manoeuvres_count_runs_of_one_advisory_per_episode():
     assert raw["speed_manoeuvres"] == raw["speed_changes"] and sum(raw["speed_changes"]) > 0
 
 
-def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog):
+def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, project_log):
     import io
-    import logging
 
     from atc_torchrl.evaluation import rollout
     from atc_torchrl.evaluation.rollout import ConstantPolicy, play
@@ -256,9 +255,8 @@ def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog)
 
     monkeypatch.setattr(rollout, "PROGRESS_S", 0.0)
     env = make_env("A", num_envs=2, aircraft=3, compile=False)
-    with caplog.at_level(logging.INFO, logger="atc_torchrl"):
-        play(env, ConstantPolicy(), 2, progress=False, desc="eval greedy")
-    lines = [r.getMessage() for r in caplog.records if "eval greedy:" in r.getMessage()]
+    play(env, ConstantPolicy(), 2, progress=False, desc="eval greedy")
+    lines = [r.getMessage() for r in project_log.records if "eval greedy:" in r.getMessage()]
     assert lines and all(" / 2 episodes, " in line for line in lines)
     # in the experiments, the evaluation CLI's stderr is captured; its progress lines go on, named
     shown = io.StringIO()
@@ -273,12 +271,10 @@ def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, caplog)
 
 
 def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(checkpoint, tmp_path, capsys,
-                                                                              monkeypatch, caplog):
+                                                                              monkeypatch, project_log):
     """num_envs=1 (as BlueSky plays) saves the episodes after each one: stopped in its second mode, the same
     command goes on and gives the same episodes, actions and statistics as a run never stopped; a partial
     file of another evaluation or an unreadable one starts over; nothing partial is left after a result."""
-    import logging
-
     from atc_torchrl.evaluation import partial as partial_mod
 
     base = [f"checkpoint={checkpoint}", "episodes=4", "num_envs=1", "seed=11", "progress=false", *SHORT]
@@ -300,12 +296,9 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     assert not (out / "result.json").exists()
     assert {f.name for f in out.glob("partial_*")} == {"partial_greedy.pt", "partial_sampled.pt"}
     monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
-    log = logging.getLogger("atc_torchrl")  # it does not propagate once the CLI set it up: listen to it directly
-    log.addHandler(caplog.handler)
-    monkeypatch.setattr(log, "level", logging.INFO)
     rc, resumed, err = _run([*base, f"out={out}"], capsys)
     assert rc == 0, err
-    assert [r.getMessage() for r in caplog.records if "resuming" in r.getMessage()] == [
+    assert [r.getMessage() for r in project_log.records if "resuming" in r.getMessage()] == [
         f"resuming the evaluation after 4 episodes ({out / 'partial_greedy.pt'})",
         f"resuming the evaluation after 2 episodes ({out / 'partial_sampled.pt'})"]
     assert (out / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
@@ -321,11 +314,10 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     assert _run([*base[:3], "seed=12", *base[4:], f"out={other}"], capsys)[0] == 130
     monkeypatch.setattr(partial_mod.PartialEvaluation, "save", save)
     (other / "partial_greedy.pt").write_bytes(b"not a torch file")
-    caplog.clear()
+    project_log.clear()
     rc, again, err = _run([*base, f"out={other}"], capsys)
-    log.removeHandler(caplog.handler)
     assert rc == 0, err
-    msgs = [r.getMessage() for r in caplog.records]
+    msgs = [r.getMessage() for r in project_log.records]
     assert any("unreadable" in m and "partial_greedy.pt" in m for m in msgs)
     assert any("of another evaluation" in m and "partial_sampled.pt" in m for m in msgs)
     assert (other / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
@@ -338,12 +330,10 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     saved = torch.load(older / "partial_sampled.pt", weights_only=True)
     del saved["stats"]["sector"]
     torch.save(saved, older / "partial_sampled.pt")
-    caplog.clear()
-    log.addHandler(caplog.handler)
+    project_log.clear()
     rc, _, err = _run([*base, f"out={older}"], capsys)
-    log.removeHandler(caplog.handler)
     assert rc == 0, err
-    assert any("holds the stats" in m and "partial_sampled.pt" in m for m in (r.getMessage() for r in caplog.records))
+    assert any("holds the stats" in m and "partial_sampled.pt" in m for m in (r.getMessage() for r in project_log.records))
     assert (older / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
 
 

@@ -4,7 +4,6 @@ bad input is one line and exit 2; a shipped policy loads in the evaluation."""
 
 import csv
 import json
-import logging
 import shutil
 
 import pytest
@@ -83,19 +82,14 @@ def test_all_writes_every_experiment_with_the_papers_figures(out):
         assert "not installed" in (out / "referee" / "referee.md").read_text()
 
 
-def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, caplog):
+def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, project_log):
     runs = out / "runs"
     kept = (runs / "d2mav_a_A_s0" / "result.json").stat().st_mtime_ns
     interrupted = runs / "d2mav_A_s0"
     before = json.loads((interrupted / "result.json").read_text())
     (interrupted / "result.json").unlink()  # as if the run had stopped after its last checkpoint
-    log = logging.getLogger("atc_torchrl")  # it does not propagate (stderr only): listen to it directly
-    log.addHandler(caplog.handler)
-    try:
-        assert main(["actions", *ARGS, "--out", str(out)]) == 0
-    finally:
-        log.removeHandler(caplog.handler)
-    text = caplog.text
+    assert main(["actions", *ARGS, "--out", str(out)]) == 0
+    text = project_log.text
     assert "job d2mav_a_A_s0: done" in text and "skipped" in text
     assert f"job d2mav_A_s0: resumed from {interrupted / 'checkpoints' / 'last.pt'}" in text
     assert (runs / "d2mav_a_A_s0" / "result.json").stat().st_mtime_ns == kept  # not trained again
@@ -106,18 +100,13 @@ def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, caplog):
     assert stamp["source_iterations"] == after["iterations"]  # its evaluation was played again on the new weights
 
 
-def test_a_moved_output_folder_keeps_its_evaluations(out, tmp_path, monkeypatch, caplog):
+def test_a_moved_output_folder_keeps_its_evaluations(out, tmp_path, monkeypatch, project_log):
     """Another clone, or the default relative experiments/: the evaluations made under the old path stay current
     (none runs again) and the report finds them."""
     shutil.copytree(out, tmp_path / "moved")
     monkeypatch.chdir(tmp_path)
-    log = logging.getLogger("atc_torchrl")
-    log.addHandler(caplog.handler)
-    try:
-        assert main(["performance", *ARGS, "--out", "moved", "--no-train"]) == 0
-    finally:
-        log.removeHandler(caplog.handler)
-    assert "evaluations to run" not in caplog.text
+    assert main(["performance", *ARGS, "--out", "moved", "--no-train"]) == 0
+    assert "evaluations to run" not in project_log.text
     ours = lambda folder: [(r["policy"], r["convention"], r["mode"], r["score_mean"])  # noqa: E731
                            for r in rows(folder / "performance" / "performance.csv")]
     assert ours(tmp_path / "moved") == ours(out) and all(r[3] != "" for r in ours(out))
@@ -195,32 +184,25 @@ def test_list_prints_each_experiment_its_budget_and_progress(out, capsys):
     assert "budget tiny" in text and "4 jobs (4 done)" in text  # transfer: C, D from scratch, D from C twice
 
 
-def test_a_transfer_job_resumes_from_its_own_last_checkpoint(out, caplog):
+def test_a_transfer_job_resumes_from_its_own_last_checkpoint(out, project_log):
     """A job started with init_from= resumes from its last.pt alone (train refuses resume= with init_from=)."""
     job = out / "runs" / "d2mav_a_D_s0_fromC"
     before = json.loads((job / "result.json").read_text())
     (job / "result.json").unlink()  # as if the session had ended mid-run
-    log = logging.getLogger("atc_torchrl")
-    log.addHandler(caplog.handler)
-    try:
-        assert main(["transfer", *ARGS, "--out", str(out)]) == 0
-    finally:
-        log.removeHandler(caplog.handler)
-    assert f"job d2mav_a_D_s0_fromC: resumed from {job / 'checkpoints' / 'last.pt'}" in caplog.text
-    assert "d2mav_a_D_s0_fromC: failed" not in caplog.text
+    assert main(["transfer", *ARGS, "--out", str(out)]) == 0
+    assert f"job d2mav_a_D_s0_fromC: resumed from {job / 'checkpoints' / 'last.pt'}" in project_log.text
+    assert "d2mav_a_D_s0_fromC: failed" not in project_log.text
     after = json.loads((job / "result.json").read_text())
     assert after["iterations"] == before["iterations"] + 1 and after["job"] == before["job"]
 
 
-def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, caplog):
+def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, project_log):
     """--no-train: done jobs are evaluated and reported, the others shown as far as they are (in training:
     episodes so far and rolling score, or not started), and none of them trains or gets a folder."""
     runs = out / "runs"
     result = runs / "d2mav_A_s0" / "result.json"
     saved = result.read_text()
     result.unlink()  # d2mav on A: stopped mid-way (its last.pt holds its episodes)
-    log = logging.getLogger("atc_torchrl")
-    log.addHandler(caplog.handler)
     argv = ["--budget", "tiny", "--jobs", "1", "--cases", "A", "--variants", "d2mav_a,d2mav,d2ma", "--no-train",
             "--out", str(out)]
     try:
@@ -230,8 +212,8 @@ def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, cap
         n = len(scores["score"])
         rolling = scores["score"][-3:].double().mean().item()  # the tiny budget's window: 3
         pending = f"in training: {n:,} of 4 episodes (rolling {rolling:.2f})"
-        assert f"job d2mav_A_s0: {pending}; not trained (--no-train)" in caplog.text
-        assert "job d2ma_A_s0: not started; not trained (--no-train)" in caplog.text
+        assert f"job d2mav_A_s0: {pending}; not trained (--no-train)" in project_log.text
+        assert "job d2ma_A_s0: not started; not trained (--no-train)" in project_log.text
         assert not result.exists() and not (runs / "d2ma_A_s0").exists()
         assert not list((out / "evals").glob("d2ma_A_s0*"))
         perf = (out / "performance" / "performance.md").read_text()
@@ -240,7 +222,6 @@ def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, cap
         conv = (out / "convergence" / "convergence.md").read_text()
         assert f"| D2MAV s0 | {pending} | 80,398 |" in conv and "| D2MA s0 | not started |" in conv
     finally:
-        log.removeHandler(caplog.handler)
         result.write_text(saved)
 
 

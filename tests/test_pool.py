@@ -108,22 +108,14 @@ def killed_job(name: str, wait_s: float):
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-def test_a_killed_job_is_one_failure_and_the_others_go_on(caplog, monkeypatch):
+def test_a_killed_job_is_one_failure_and_the_others_go_on(project_log):
     """A job whose process dies is reported failed with the reason; the one beside it, the one queued after
     it and the one that waits for the finished job all run (a broken process pool used to end them all)."""
-    import logging
-
     from atc_torchrl.experiments.pool import execute
 
     tasks = [Task("killed", 0.0), Task("beside", 1.0), Task("queued", 0.0), Task("after", 0.0)]
     jobs = {"killed": killed_job}
-    log = logging.getLogger("atc_torchrl")
-    log.addHandler(caplog.handler)
-    monkeypatch.setattr(log, "level", logging.INFO)
-    try:
-        ok = execute(tasks, 2, lambda t: (jobs.get(t.name, finished_job), (t.name, t.save_s)),
-                     lambda t: "beside" if t.name == "after" else None, {})
-    finally:
-        log.removeHandler(caplog.handler)
+    ok = execute(tasks, 2, lambda t: (jobs.get(t.name, finished_job), (t.name, t.save_s)),
+                 lambda t: "beside" if t.name == "after" else None, {})
     assert ok == {"killed": False, "beside": True, "queued": True, "after": True}
-    assert "killed: failed: its process was killed by SIGKILL (the kernel's OOM killer" in caplog.text
+    assert "killed: failed: its process was killed by SIGKILL (the kernel's OOM killer" in project_log.text
