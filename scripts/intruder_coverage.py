@@ -35,7 +35,8 @@ class Coverage:
         self.nearest_weight = 0.0  # the weight of the nearest intruder
 
     @torch.no_grad()
-    def record(self, net, s, own, intruders, mask):
+    def record(self, eta, own, intruders, mask):
+        """eta [N, K]: the attention weights the network used on these rows."""
         counts = mask.sum(-1)
         self.hist += torch.bincount(counts.clamp_max(len(self.hist) - 1), minlength=len(self.hist))
         some, over = counts > 0, counts > self.n
@@ -43,7 +44,6 @@ class Coverage:
         self.rows["over_n"] += int(over.sum())
         if not some.any():
             return
-        eta, _ = net.attention(s, intruders, mask)
         top = eta.argmax(-1, keepdim=True)
         self.top_weight += float(eta.max(-1).values[some].sum())
         for sort in ("distance", "time"):
@@ -82,13 +82,18 @@ def measure(path: str, episodes: int, n: int, num_envs: int) -> dict:
     if not hasattr(net, "attention"):
         raise SystemExit(f"{path}: model {cfg.model.name} has no attention; give a D2MAV-A checkpoint")
     cov = Coverage(n)
-    summarize = net.summarize
+    summarize, attention, used = net.summarize, net.attention, {}
 
-    def recording(s, own, intruders, mask):  # the network's own summary, recorded on the way
-        cov.record(net, s, own, intruders, mask)
-        return summarize(s, own, intruders, mask)
+    def attending(s, intruders, mask):  # keeps the weights the summary is made of: attention computed once
+        used["eta"], c = attention(s, intruders, mask)
+        return used["eta"], c
 
-    net.summarize = recording
+    def recording(s, own, intruders, mask):  # the network's own summary, its weights recorded on the way
+        out = summarize(s, own, intruders, mask)
+        cov.record(used.pop("eta"), own, intruders, mask)
+        return out
+
+    net.summarize, net.attention = recording, attending
     env_cfg = {**asdict(cfg.env), "compile": False}
     summary, _ = evaluate_policy(mode_policy(net, "greedy", cfg.seed), env_cfg, episodes, num_envs, cfg.seed,
                                  progress=True, desc=f"{cfg.env.case} greedy")

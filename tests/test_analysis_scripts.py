@@ -56,15 +56,25 @@ def test_coverage_is_complete_when_no_aircraft_has_more_intruders_than_n():
     mask = torch.arange(8) < counts.unsqueeze(-1)
     intruders = intruders * mask.unsqueeze(-1)
     small = cov_mod.Coverage(n=8)  # N as large as the width: every intruder is kept
-    small.record(net, net.own_encoder(own), own, intruders, mask)
+    eta, _ = net.attention(net.own_encoder(own), intruders, mask)
+    small.record(eta, own, intruders, mask)
     r = small.report()
     assert r["mass_time_all"] == pytest.approx(1.0) and r["mass_distance_all"] == pytest.approx(1.0)
     assert r["share_over_n"] == 0 and r["agent_steps"] == 64
     tight = cov_mod.Coverage(n=1)  # one kept: its mass is the weight of the nearest, below 1 with company
-    tight.record(net, net.own_encoder(own), own, intruders, mask)
+    tight.record(eta, own, intruders, mask)
     t = tight.report()
     assert t["mass_distance_all"] == pytest.approx(t["nearest_weight"]) and t["mass_distance_over_n"] < 1
     assert t["share_over_n"] == pytest.approx(float((counts > 1).float().mean()))
+
+
+def test_coverage_records_the_attention_a_shipped_policy_plays_with():
+    """measure() wraps the network so that each summary's own weights are recorded (attention computed once):
+    one fresh episode of the shipped case-A policy, every active agent-step with an intruder counted."""
+    cov_mod = _script("intruder_coverage")
+    r = cov_mod.measure(str(ROOT / "policies" / "d2mav_a_case_A_seed0.pt"), episodes=1, n=5, num_envs=1)
+    assert r["case"] == "A" and r["agent_steps"] > 0 and 0 < r["top_weight"] <= 1
+    assert 0 < r["mass_distance_all"] <= 1 + 1e-6 and r["intruders_mean"] > 0
 
 
 def test_sector_curves_draws_a_case_d_run(tmp_path):

@@ -87,6 +87,12 @@ def job_result(out: Path, job: Job) -> dict | None:
     return load_result(run_dir(out, job.name) / "result.json")
 
 
+def done_result(out: Path, job: Job) -> dict | None:
+    """The job's result.json when the job is done with these settings (job_state "done"), else None."""
+    result = job_result(out, job)
+    return result if result is not None and result.get("job") == job.identity() else None
+
+
 def job_state(out: Path, job: Job) -> str:
     """done | stale (done, with other settings) | resumable | new. A done job whose settings differ only in a
     larger episode budget, and which has not converged, is resumable: a budget raised later extends it."""
@@ -211,10 +217,10 @@ def training_scores(out: Path, job: Job) -> list[int]:
 
 def status_text(opts: Options, job: Job) -> str:
     """A job's cell in the reports: converged_text when done, else how far its training is."""
-    state = job_state(opts.out, job)
-    if state == "done":
-        return converged_text(job_result(opts.out, job))
-    if state == "stale":
+    result = done_result(opts.out, job)
+    if result is not None:
+        return converged_text(result)
+    if job_state(opts.out, job) == "stale":
         return "its folder holds a run with other settings"
     scores = training_scores(opts.out, job)
     if not scores:

@@ -86,8 +86,7 @@ def _plt():
     return plt
 
 
-def _save(fig, ax, path: Path, legend_loc="best") -> Path:
-    ax.legend(loc=legend_loc, fontsize=8)
+def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     _plt().close(fig)
@@ -112,7 +111,8 @@ def curves_png(path: Path, curves: dict, window: int, optimum: float, title: str
     ax.axhline(optimum, color="grey", ls="--", lw=1, label="optimum")
     ax.set(xlabel="training episode", ylabel=f"{window}-episode rolling mean score", title=title)
     ax.set_ylim(0, optimum + 1)
-    return _save(fig, ax, path, "lower right")
+    ax.legend(loc="lower right", fontsize=8)
+    return _save(fig, path)
 
 
 def lines_png(path: Path, panels: list[dict], title: str, columns: int | None = None) -> Path:
@@ -132,7 +132,7 @@ def lines_png(path: Path, panels: list[dict], title: str, columns: int | None = 
     for ax in axes.flat[len(panels):]:
         ax.set_axis_off()
     fig.suptitle(title)
-    return _save(fig, axes.flat[len(panels) - 1], path)
+    return _save(fig, path)
 
 
 def bars_png(path: Path, groups: list[str], panels: list[dict], stacked: dict | None = None,
@@ -168,4 +168,5 @@ def bars_png(path: Path, groups: list[str], panels: list[dict], stacked: dict | 
         names = " | ".join(f"{k}{'' if i == 0 else ' (hatched)'}" for i, k in enumerate(stacked))
         ax.set(ylabel="fraction of actions", title=f"{stacked_title}: {names}")
         ax.set_ylim(0, 1)
-    return _save(fig, axes[0, -1], path)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
