@@ -79,5 +79,5 @@ checkpoint:
 seed: 0
 threads: 1
 device: cpu
-resume: null
+resume: /work/main/experiments/runs/d2mav_time_C_s0/checkpoints/last.pt
 init_from: null
