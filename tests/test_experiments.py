@@ -174,6 +174,7 @@ def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):
     assert status_text(opts, training_job(opts, "d2ma", "A", 0)) == "not started"
     write_json(d / "result.json", {"job": job.identity(), "episodes": 4, "converged_at_episode": 3})
     assert job_state(tmp_path, training_job(more, "d2mav", "A", 0)) == "done"  # converged: nothing to extend
+    assert status_text(more, training_job(more, "d2mav", "A", 0)) == "3"  # and its cell says where it converged
 
 
 def test_list_prints_each_experiment_its_budget_and_progress(out, capsys):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import statistics
 
 from atc_torchrl.experiments.budgets import PAPER_NAME, Options
-from atc_torchrl.experiments.jobs import (Job, converged_text, grid, done_result, job_result, status_text, training_job,
+from atc_torchrl.experiments.jobs import (Job, converged_text, grid, job_result, job_status, status_text, training_job,
                                           training_scores)
 from atc_torchrl.experiments.report import curves_png, folder, md_table, paper, write_outputs
 
@@ -37,7 +37,7 @@ def median_text(opts: Options, variant: str, case: str) -> str:
     """The median episodes to convergence over a variant's finished seeds of a case (a dash below two); a seed
     that ran out of budget counts as more than any that converged (so the median itself may be "not within")."""
     jobs = [training_job(opts, variant, case, seed) for seed in opts.seeds]
-    done = [r for r in (done_result(opts.out, j) for j in jobs) if r is not None]
+    done = [r for state, r in (job_status(opts.out, j) for j in jobs) if state == "done"]
     if len(done) < 2:  # one seed: its own row says it
         return "—"
     mid = statistics.median(r.get("converged_at_episode") or float("inf") for r in done)

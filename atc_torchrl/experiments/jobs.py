@@ -87,26 +87,25 @@ def job_result(out: Path, job: Job) -> dict | None:
     return load_result(run_dir(out, job.name) / "result.json")
 
 
-def done_result(out: Path, job: Job) -> dict | None:
-    """The job's result.json when the job is done with these settings (job_state "done"), else None."""
-    result = job_result(out, job)
-    return result if result is not None and result.get("job") == job.identity() else None
+def job_status(out: Path, job: Job) -> tuple[str, dict | None]:
+    """(job_state, its result.json or None), the file read once."""
+    d = run_dir(out, job.name)
+    result = load_result(d / "result.json")
+    resumable = "resumable" if (d / "checkpoints" / "last.pt").is_file() else "new"
+    if result is None:
+        return resumable, None
+    if result.get("job") == job.identity():
+        return "done", result
+    if _budget_free(result.get("job") or {}) != _budget_free(job.identity()):
+        return "stale", result
+    done = result.get("converged_at_episode") or result["episodes"] >= job_budget(job)
+    return ("done" if done else resumable), result
 
 
 def job_state(out: Path, job: Job) -> str:
     """done | stale (done, with other settings) | resumable | new. A done job whose settings differ only in a
     larger episode budget, and which has not converged, is resumable: a budget raised later extends it."""
-    d = run_dir(out, job.name)
-    result = load_result(d / "result.json")
-    resumable = "resumable" if (d / "checkpoints" / "last.pt").is_file() else "new"
-    if result is None:
-        return resumable
-    if result.get("job") == job.identity():
-        return "done"
-    if _budget_free(result.get("job") or {}) != _budget_free(job.identity()):
-        return "stale"
-    done = result.get("converged_at_episode") or result["episodes"] >= job_budget(job)
-    return "done" if done else resumable
+    return job_status(out, job)[0]
 
 
 def job_budget(job: Job) -> int:
@@ -217,10 +216,10 @@ def training_scores(out: Path, job: Job) -> list[int]:
 
 def status_text(opts: Options, job: Job) -> str:
     """A job's cell in the reports: converged_text when done, else how far its training is."""
-    result = done_result(opts.out, job)
-    if result is not None:
+    state, result = job_status(opts.out, job)
+    if state == "done":
         return converged_text(result)
-    if job_state(opts.out, job) == "stale":
+    if state == "stale":
         return "its folder holds a run with other settings"
     scores = training_scores(opts.out, job)
     if not scores:
