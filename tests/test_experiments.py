@@ -9,7 +9,7 @@ import shutil
 import pytest
 import torch
 
-from atc_torchrl.experiments.__main__ import main
+from atc_torchrl.experiments.__main__ import job_threads, main
 from atc_torchrl.experiments.evals import bluesky_installed
 from atc_torchrl.experiments.runner import EXPERIMENTS
 
@@ -91,11 +91,14 @@ def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, project_log):
     assert main(["actions", *ARGS, "--out", str(out)]) == 0
     text = project_log.text
     assert "job d2mav_a_A_s0: done" in text and "skipped" in text
-    assert f"job d2mav_A_s0: resumed from {interrupted / 'checkpoints' / 'last.pt'}" in text
+    threads = job_threads(1)  # --jobs 1: the one job gets every usable core
+    assert f"job d2mav_A_s0: resumed from {interrupted / 'checkpoints' / 'last.pt'} ({threads} torch thread" in text
     assert (runs / "d2mav_a_A_s0" / "result.json").stat().st_mtime_ns == kept  # not trained again
     after = json.loads((interrupted / "result.json").read_text())
     # counters continue from last.pt: one more iteration (a restart would redo the same 'before' iterations)
     assert after["iterations"] == before["iterations"] + 1 and after["episodes"] >= before["episodes"]
+    assert after["job"] == before["job"] and "threads=1" in after["job"]["overrides"]  # a speed: the same job
+    assert f"threads: {threads}\n" in (interrupted / "config.yaml").read_text()  # the resumed leg ran with them
     stamp = json.loads((out / "evals" / "d2mav_A_s0_last_project" / "args.json").read_text())
     assert stamp["source_iterations"] == after["iterations"]  # its evaluation was played again on the new weights
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -38,7 +39,7 @@ def _parser() -> Parser:
     p.add_argument("paths", nargs="*", help="ship: the run folder (or checkpoint) and the file to write")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="full")
     p.add_argument("--out", default=None, help="output folder (default experiments/, tiny: experiments/tiny/)")
-    p.add_argument("--jobs", type=int, default=2, help="processes at once, one torch thread each (default 2)")
+    p.add_argument("--jobs", type=int, default=2, help="processes at once (default 2); each training job gets cores / N torch threads")
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated, of A, B, C")
     p.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
     p.add_argument("--seeds", default="0", help="comma-separated training seeds")
@@ -80,8 +81,15 @@ def options(args, p: Parser) -> Options:
     argv = [f"--budget {args.budget}", f"--out {out}", f"--jobs {args.jobs}", f"--cases {','.join(cases)}",
             f"--variants {','.join(variants)}", f"--seeds {','.join(map(str, seeds))}"]
     argv += [f"--psi-baselines {args.psi_baselines:g}"] * (args.psi_baselines != 0) + ["--mvp"] * args.mvp
-    return Options(BUDGETS[args.budget], out, args.jobs, cases, variants, seeds, args.psi_baselines, args.mvp,
-                   not args.no_train, not args.report_only, tuple(argv))
+    return Options(BUDGETS[args.budget], out, args.jobs, job_threads(args.jobs), cases, variants, seeds,
+                   args.psi_baselines, args.mvp, not args.no_train, not args.report_only, tuple(argv))
+
+
+def job_threads(jobs: int) -> int:
+    """Torch threads per training job: the cores this process may use, shared among `jobs` (one job on a
+    2-core machine gets both; two get one each, as before)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // jobs)
 
 
 def main(argv=None) -> int:

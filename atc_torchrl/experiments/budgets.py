@@ -74,7 +74,8 @@ class Options:
 
     budget: Budget
     out: Path
-    jobs: int = 2  # processes at once (training runs, evaluations), one torch thread each
+    jobs: int = 2  # processes at once (training runs, evaluations)
+    threads: int = 1  # torch threads of each training job: the usable cores shared among the jobs (job_threads)
     cases: tuple = CASES
     variants: tuple = VARIANTS
     seeds: tuple = (0,)

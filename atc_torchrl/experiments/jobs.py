@@ -3,8 +3,8 @@
 A job whose result.json exists is done (skipped); one whose checkpoints/last.pt exists is resumed (resume=,
 which continues counters, optimiser, RNG streams and episodes); otherwise it starts. Each runs through the
 project's own config composition (conf/ with Hydra's compose API, to_train_config) and
-atc_torchrl.training.trainer.train, in this process (jobs=1) or in spawned worker processes, one torch
-thread each. A job that fails is one line; the others go on.
+atc_torchrl.training.trainer.train, in this process (jobs=1) or in spawned worker processes, each with the
+usable cores / jobs torch threads (one each for two jobs on two cores). A job that fails is one line; the others go on.
 """
 
 from __future__ import annotations
@@ -138,8 +138,10 @@ def summary_line(result: dict) -> str:
     return f"{what}, rolling score {result['score_rolling']:.2f}, {result['wall_s']:.0f} s"
 
 
-def _train(job: Job, out: str) -> Outcome:
-    """Run one job (in this process or a worker): compose conf/ with its overrides, train, write result.json."""
+def _train(job: Job, out: str, threads: int = 1) -> Outcome:
+    """Run one job (in this process or a worker): compose conf/ with its overrides, train, write result.json.
+    `threads`: its torch threads, in place of the job's threads=1 (a speed, not a setting of the run: the job's
+    identity keeps threads=1, so a run resumed with another count is the same job)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -150,7 +152,7 @@ def _train(job: Job, out: str) -> Outcome:
 
     d = run_dir(Path(out), job.name)
     last = d / "checkpoints" / "last.pt"
-    overrides = list(job.overrides)
+    overrides = [f"threads={threads}" if o.startswith("threads=") else o for o in job.overrides]
     if last.is_file():  # resume continues the job's own weights: its init_from= applied when it started
         overrides = [o for o in overrides if not o.startswith("init_from=")] + [f"resume={last}"]
     GlobalHydra.instance().clear()
@@ -161,7 +163,8 @@ def _train(job: Job, out: str) -> Outcome:
         return Outcome(job.name, False, f"bad overrides: {compose_error(exc)}")
     finally:
         GlobalHydra.instance().clear()
-    log.info("job %s: %s", job.name, f"resumed from {last}" if last.is_file() else "started")
+    log.info("job %s: %s (%d torch thread%s)", job.name, f"resumed from {last}" if last.is_file() else "started",
+             threads, "s" * (threads > 1))
     try:
         cfg = to_train_config(cfg)
         result = train(cfg, d, hooks=[Progress(job.name, cfg.train.episodes)])
@@ -192,7 +195,7 @@ def run_jobs(opts: Options, jobs: list[Job]) -> dict[str, bool]:
         todo.sort(key=lambda j: j.variant in SLOW_VARIANTS)
         if opts.jobs > 1:
             os.environ["TQDM_DISABLE"] = "1"  # the workers' progress is the jobs' periodic lines
-        ok.update(execute(todo, opts.jobs, lambda j: (_train, (j, str(opts.out))), lambda j: j.after, ok))
+        ok.update(execute(todo, opts.jobs, lambda j: (_train, (j, str(opts.out), opts.threads)), lambda j: j.after, ok))
     return ok
 
 
