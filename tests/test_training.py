@@ -325,6 +325,34 @@ def test_select_episodes_0_ranks_best_pt_by_the_training_window(tmp_path, monkey
     assert result["best_score"] == ck["counters"]["best_score"] == max(_rolling_after_window(tmp_path, 3))
 
 
+def test_a_run_resumed_from_last_pt_alone_gets_its_best_pt_back(tmp_path):
+    """last.pt carries best.pt's contents: a run resumed from last.pt alone (another machine, a clone with
+    only last.pt committed) writes the best.pt its counters describe; a last.pt of before that change, resumed
+    in its own folder, carries that folder's best.pt on."""
+    first = tmp_path / "first"
+    window = ("convergence.window=3", "checkpoint.select_every=1")
+    train(config(*CROSS, *window, "train.iterations=4"), first)
+    best = load_checkpoint(first / "checkpoints" / "best.pt")
+    last = load_checkpoint(first / "checkpoints" / "last.pt")
+    assert math.isfinite(last["counters"]["best_score"]), "the test needs a best.pt"
+    assert_identical(last["best_pt"]["loss"], best["loss"], "last.pt's best_pt")
+    alone = tmp_path / "alone.pt"  # last.pt without its folder
+    (first / "checkpoints" / "last.pt").rename(alone)
+    moved = tmp_path / "moved"
+    result = train(config(*CROSS, *window, "train.iterations=4", f"resume={alone}"), moved)
+    restored = load_checkpoint(moved / "checkpoints" / "best.pt")
+    assert_identical(restored["loss"], best["loss"], "best.pt written from last.pt")
+    assert restored["counters"] == best["counters"]
+    assert result["best"]["path"] == str(moved / "checkpoints" / "best.pt")
+    assert "from the resumed last.pt" in (moved / "train.log").read_text()
+
+    del last["best_pt"]  # as written before last.pt carried it
+    old = first / "checkpoints" / "last.pt"
+    torch.save(last, old)
+    train(config(*CROSS, *window, "train.iterations=4", f"resume={old}"), first)
+    assert_identical(load_checkpoint(old)["best_pt"]["loss"], best["loss"], "carried on from the folder's best.pt")
+
+
 def _rolling_after_window(run_dir, window):
     """The rolling scores logged once `window` episodes were played (from the CSV scalars)."""
     episodes = dict(_csv(run_dir, "episodes"))

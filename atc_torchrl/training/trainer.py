@@ -136,6 +136,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "minibatches"))
         self._best = None  # the weights to write as best.pt in the checkpoint phase
         self._best_selection = None  # ... and the selection that chose them
+        self._best_pt = None  # what best.pt holds (weights, counters, selection), carried in last.pt (_carry_best)
         self._selected_at = None  # the iteration of this run's last selection (the weights it scored)
         self._signals: StopSignals | None = None  # while run() runs
         self.saved: dict[str, int] = {}  # checkpoint name -> the iteration it was saved at, in this run
@@ -193,10 +194,43 @@ class Trainer:
             log.info("the resumed run ranked best.pt by %s (score %.3f), this one by %s: its first candidate "
                      "replaces best.pt", rule.replace("_", " "), c["best_score"], self.rule.replace("_", " "))
             c.update(NO_BEST)
+        self._carry_best(ck)
         log.info("resumed from %s at iteration %d (%d episodes, best.pt score %.3f)", cfg.resume,
                  c["iteration"], self.tracker.episodes, c["best_score"])
         ck["env_diff"] = sorted(k for k, v in vars(saved).items() if getattr(cfg.env, k) != v)
         return ck
+
+    def _carry_best(self, ck: dict):
+        """last.pt carries best.pt's contents, so that a run resumed from last.pt alone (another machine, a
+        fresh clone with only last.pt committed) still has the best.pt its counters describe: written again
+        here when this run's folder lacks it or holds another. Older last.pt files carry none: then this
+        folder's best.pt, if it is the one the counters describe, is carried on from here."""
+        c, path = self.counters, self.ckpt_dir / "best.pt"
+        if not math.isfinite(c["best_score"]):  # none yet, or the resumed run ranked by another rule
+            return
+        matches = lambda b: b.get("counters", {}).get("best_iteration") == c["best_iteration"]  # noqa: E731
+        try:
+            on_disk = load_checkpoint(path) if path.is_file() else None
+        except ConfigError:  # unreadable: replaced by the carried one if there is one, otherwise left as it is
+            on_disk = None
+        carried = ck.get("best_pt")
+        if carried is None:
+            if on_disk is not None and matches(on_disk):
+                self._best_pt = {k: on_disk.get(k) for k in ("loss", "counters", "selection")}
+            return
+        self._best_pt = carried
+        if on_disk is None or not matches(on_disk):
+            save_checkpoint(path, self._best_payload())
+            self.saved["best.pt"] = c["best_iteration"]
+            log.info("wrote %s from the resumed last.pt (its best weights: episode %d, score %.3f)", path,
+                     c["best_episode"], c["best_score"])
+
+    def _best_payload(self) -> dict:
+        b = self._best_pt
+        payload = {**self.payload(weights=b["loss"], env=False), "counters": b["counters"]}
+        if b.get("selection") is not None:
+            payload["selection"] = b["selection"]
+        return payload
 
     def _restore_episodes(self):
         ck = self.resumed
@@ -336,10 +370,8 @@ class Trainer:
     def checkpoint(self, final: bool = False):
         every = self.cfg.checkpoint.every
         if self._best is not None:
-            payload = self.payload(weights=self._best, env=False)
-            if self._best_selection is not None:
-                payload["selection"] = self._best_selection
-            save_checkpoint(self.ckpt_dir / "best.pt", payload)
+            self._best_pt = {"loss": self._best, "counters": dict(self.counters), "selection": self._best_selection}
+            save_checkpoint(self.ckpt_dir / "best.pt", self._best_payload())
             self.saved["best.pt"] = self.counters["iteration"]
             self._best = self._best_selection = None
         if final or (every > 0 and self.counters["iteration"] % every == 0):
@@ -462,6 +494,8 @@ class Trainer:
             "rng": {"torch": torch.get_rng_state(), "minibatches": self.gen.get_state(),
                     **({"cuda": torch.cuda.get_rng_state(self.device)} if self.device.type == "cuda" else {})},
         }
+        if weights is None and self._best_pt is not None:  # last.pt: best.pt's contents too (_carry_best)
+            p["best_pt"] = self._best_pt
         state = self.env.state_dict() if (env and self.env is not None) else None
         if state is not None:  # in-process: the simulator is tensors, so a resumed run continues the same episodes
             p["env"] = state
