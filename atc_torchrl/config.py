@@ -126,10 +126,15 @@ class CollectorConfig:
     # backend=ray: null = a local Ray started by the run; "auto" (this machine's cluster); host:port; ray://host:port
     ray_address: Optional[str] = None
     ray_num_cpus: Optional[int] = None  # the local Ray's CPUs (null = this machine's cores, at least `workers`)
+    # torch threads while this process collects (the learner's `threads` in the update): collection is many
+    # small ops, which more threads slow down (D2MAV-Time, case C, 2-core CPU: 7.2 s per batch at 1 thread,
+    # 17.8 s at 2, scripts/benchmark_train.py); workers > 0 collect in processes of one thread each
+    threads: int = 1
 
     def __post_init__(self):
         _positive("collector", "workers", self.workers, integer=True, zero=True)
         _positive("collector", "ray_num_cpus", self.ray_num_cpus, integer=True, allow_none=True)
+        _positive("collector", "threads", self.threads, integer=True)
         if self.backend not in ("local", "ray"):
             raise ConfigError(f"collector.backend={self.backend!r}: choose local or ray")
         if self.backend == "ray" and (self.workers < 1 or self.whole_episodes):

@@ -49,6 +49,7 @@ from atc_torchrl.training.collect import batches, make_collector, sync_weights
 from atc_torchrl.training.episodes import EpisodeTracker
 from atc_torchrl.training.loggers import make_loggers
 from atc_torchrl.training.ppo import FiniteGuard, add_advantages, make_loss, ppo_update, valid_entries
+from atc_torchrl.utils.hardware import torch_threads
 from atc_torchrl.utils.seeding import derive_seed
 
 log = logging.getLogger("atc_torchrl")
@@ -270,7 +271,8 @@ class Trainer:
     def collect(self):
         """The next batch [W*E, T]; finished episodes recorded; with checkpoint.select_episodes=0, the best.pt
         candidate (the pre-update weights, which played the newest episodes of the rolling score)."""
-        batch = next(self._batches, None)
+        with torch_threads(min(self.cfg.threads, self.cfg.collector.threads)):
+            batch = next(self._batches, None)
         if batch is None:
             raise RuntimeError("the collector stopped yielding batches")
         batch = batch.reshape(-1, batch.shape[-1])
@@ -357,14 +359,9 @@ class Trainer:
         left as they were."""
         from atc_torchrl.evaluation.evaluate import evaluate_modes
 
-        threads = torch.get_num_threads()
-        try:
-            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
-                torch.set_num_threads(1)
-                played = evaluate_modes(self.body.module, self.cfg.env, n, num_envs=min(50, n), seed=self.cfg.seed,
-                                        stream=stream, progress=progress, device=self.device)
-        finally:
-            torch.set_num_threads(threads)
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []), torch_threads(1):
+            played = evaluate_modes(self.body.module, self.cfg.env, n, num_envs=min(50, n), seed=self.cfg.seed,
+                                    stream=stream, progress=progress, device=self.device)
         return {mode: summary for mode, (summary, _) in played.items()}
 
     def checkpoint(self, final: bool = False):
