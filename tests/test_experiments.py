@@ -14,7 +14,8 @@ from atc_torchrl.experiments.evals import bluesky_installed
 from atc_torchrl.experiments.runner import EXPERIMENTS
 
 # One case and D2MAV-A in the performance table (actions adds D2MAV, transfer C and D): five training jobs
-ARGS = ["--budget", "tiny", "--jobs", "1", "--cases", "A", "--variants", "d2mav_a"]
+# One thread per job: pytest runs two files at once on two cores
+ARGS = ["--budget", "tiny", "--jobs", "1", "--threads", "1", "--cases", "A", "--variants", "d2mav_a"]
 
 
 def rows(path):
@@ -88,10 +89,10 @@ def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, project_log):
     interrupted = runs / "d2mav_A_s0"
     before = json.loads((interrupted / "result.json").read_text())
     (interrupted / "result.json").unlink()  # as if the run had stopped after its last checkpoint
-    assert main(["actions", *ARGS, "--out", str(out)]) == 0
+    assert main(["actions", *ARGS, "--threads", "2", "--out", str(out)]) == 0  # the last --threads counts
     text = project_log.text
     assert "job d2mav_a_A_s0: done" in text and "skipped" in text
-    threads = job_threads(1)  # --jobs 1: the one job gets every usable core
+    threads = 2
     assert f"job d2mav_A_s0: resumed from {interrupted / 'checkpoints' / 'last.pt'} ({threads} torch thread" in text
     assert (runs / "d2mav_a_A_s0" / "result.json").stat().st_mtime_ns == kept  # not trained again
     after = json.loads((interrupted / "result.json").read_text())
@@ -123,6 +124,7 @@ def test_a_moved_output_folder_keeps_its_evaluations(out, tmp_path, monkeypatch,
     (["scaling", "--variants", "d2mav_x"], "'d2mav_x' is not one of"),
     (["ship", "only_one_path"], "ship takes two paths"),
     (["performance", "--no-train", "--report-only"], "not allowed with argument --no-train"),
+    (["performance", "--threads", "0"], "--threads 0: must be at least 1"),
 ])
 def test_bad_input_is_one_error_line_and_exit_2(argv, says, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -148,6 +150,13 @@ def test_ship_writes_a_weights_only_file_the_evaluation_loads(out, tmp_path, cap
                      "progress=false"]) == 0
     result = json.loads((tmp_path / "eval" / "result.json").read_text())
     assert result["model"] == "d2mav_a" and result["greedy"]["episodes"] == 2
+
+
+def test_jobs_share_the_usable_cores_by_default():
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    assert [job_threads(n) for n in (1, 2, cores + 1)] == [cores, max(1, cores // 2), 1]
 
 
 def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):

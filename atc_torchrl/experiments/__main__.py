@@ -39,7 +39,9 @@ def _parser() -> Parser:
     p.add_argument("paths", nargs="*", help="ship: the run folder (or checkpoint) and the file to write")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="full")
     p.add_argument("--out", default=None, help="output folder (default experiments/, tiny: experiments/tiny/)")
-    p.add_argument("--jobs", type=int, default=2, help="processes at once (default 2); each training job gets cores / N torch threads")
+    p.add_argument("--jobs", type=int, default=2, help="processes at once (default 2)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads of each training job (default: the usable cores / --jobs)")
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated, of A, B, C")
     p.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
     p.add_argument("--seeds", default="0", help="comma-separated training seeds")
@@ -67,6 +69,8 @@ def _choices(p: Parser, flag: str, text: str, allowed) -> tuple:
 def options(args, p: Parser) -> Options:
     if args.jobs < 1:
         p.error(f"--jobs {args.jobs}: must be at least 1")
+    if args.threads is not None and args.threads < 1:
+        p.error(f"--threads {args.threads}: must be at least 1")
     if not args.psi_baselines >= 0:
         p.error(f"--psi-baselines {args.psi_baselines}: must be a non-negative number")
     try:
@@ -81,7 +85,7 @@ def options(args, p: Parser) -> Options:
     argv = [f"--budget {args.budget}", f"--out {out}", f"--jobs {args.jobs}", f"--cases {','.join(cases)}",
             f"--variants {','.join(variants)}", f"--seeds {','.join(map(str, seeds))}"]
     argv += [f"--psi-baselines {args.psi_baselines:g}"] * (args.psi_baselines != 0) + ["--mvp"] * args.mvp
-    return Options(BUDGETS[args.budget], out, args.jobs, job_threads(args.jobs), cases, variants, seeds,
+    return Options(BUDGETS[args.budget], out, args.jobs, args.threads or job_threads(args.jobs), cases, variants, seeds,
                    args.psi_baselines, args.mvp, not args.no_train, not args.report_only, tuple(argv))
 
 
