@@ -56,6 +56,7 @@ collector:
   backend: local
   ray_address: null
   ray_num_cpus: null
+  threads: 1
 logger:
   csv: true
   tensorboard: false
@@ -77,7 +78,7 @@ checkpoint:
   select_every: 500
   select_episodes: 50
 seed: 0
-threads: 1
+threads: 2
 device: cpu
 resume: /work/main/experiments/runs/d2mav_time_C_s0/checkpoints/last.pt
 init_from: null
