@@ -528,13 +528,14 @@ def test_train_log_holds_the_run_lines_without_logging_set_up(tmp_path):
 
 # ----- 12: reproducible runs with worker processes ---------------------------------------------------------------
 def test_multi_worker_runs_are_reproducible(tmp_path):
-    runs = {name: TrainPy(tmp_path, tmp_path / name, *WORKERS, "train.iterations=2", "seed=0", name=name)
-            for name in ("a", "b")}  # side by side: timing must not matter
+    runs = {name: TrainPy(tmp_path, tmp_path / name, *WORKERS, "train.iterations=2", f"seed={seed}", name=name)
+            for name, seed in (("a", 0), ("b", 0), ("other", 1))}  # side by side: timing must not matter
     for name, p in runs.items():
         assert p.finish(timeout=300) == 0, (name, p.stderr[-3000:])
-    a, b = (load_checkpoint(tmp_path / n / "checkpoints" / "last.pt")["loss"] for n in ("a", "b"))
+    a, b, other = (load_checkpoint(tmp_path / n / "checkpoints" / "last.pt")["loss"] for n in ("a", "b", "other"))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    assert any(not torch.equal(a[k], other[k]) for k in a if a[k].is_floating_point())  # the seed is applied
     # not equal because nothing happened: both updates moved the policy, by the same amount in both runs
     kl = [(tmp_path / n / "csv" / n / "scalars" / "kl_approx.csv").read_text() for n in ("a", "b")]
     assert kl[0] == kl[1] and all(abs(float(line.split(",")[1])) > 1e-7 for line in kl[0].splitlines())
