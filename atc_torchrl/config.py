@@ -109,6 +109,9 @@ class AlgoConfig:
             raise ConfigError(f"algo.critic_loss = {self.critic_loss!r}: choose one of l1, l2, smooth_l1")
 
 
+START_METHODS = ("auto", "fork", "spawn", "forkserver")  # collector.start_method
+
+
 @dataclass
 class CollectorConfig:
     """Collection: workers = 0 runs the episodes in this process; W > 0 runs W MultiSyncCollector workers
@@ -130,9 +133,15 @@ class CollectorConfig:
     # small ops, which more threads slow down (D2MAV-Time, case C, 2-core CPU: 7.2 s per batch at 1 thread,
     # 17.8 s at 2, scripts/benchmark_train.py); workers > 0 collect in processes of one thread each
     threads: int = 1
+    # how workers > 0 start: auto = fork for the fast simulator when CUDA is not in use in this process (a
+    # worker is ready in well under a second instead of importing torch and torchrl for 8 s on a 2-core CPU),
+    # spawn otherwise (BlueSky's per-process simulator state; CUDA cannot be used in a forked child)
+    start_method: str = "auto"
 
     def __post_init__(self):
         _positive("collector", "workers", self.workers, integer=True, zero=True)
+        if self.start_method not in START_METHODS:
+            raise ConfigError(f"collector.start_method={self.start_method!r}: choose one of {', '.join(START_METHODS)}")
         _positive("collector", "ray_num_cpus", self.ray_num_cpus, integer=True, allow_none=True)
         _positive("collector", "threads", self.threads, integer=True)
         if self.backend not in ("local", "ray"):

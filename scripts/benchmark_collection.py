@@ -1,10 +1,11 @@
 """Collection scaling in one run: episodes/s of the training collectors, untrained policy, case A.
 
     python scripts/benchmark_collection.py [--episodes 8] [--steps 128] [--iterations 4] [--workers 1,2,4]
-                                           [--ray-workers 2] [--aircraft 10] [--no-ray]
+                                           [--start-methods fork,spawn] [--ray-workers 2] [--aircraft 10] [--no-ray]
 
 Each setup collects the same batch, --episodes episode streams of --steps decisions: in-process batching
-(collector.workers=0), W worker processes of episodes / W each (MultiSyncCollector), and W Ray remote
+(collector.workers=0), W worker processes of episodes / W each (MultiSyncCollector), started by each of
+--start-methods (collector.start_method: the start-up column shows what forking saves), and W Ray remote
 collectors on a local Ray (collector.backend=ray; skipped without the ray extra). After one untimed batch
 (worker start-up, first weights) it times --iterations batches, each followed by the weight sync training
 does. Episodes/s counts episodes that ended inside the timed batches; env-steps/s (one step of one episode
@@ -28,10 +29,10 @@ from atc_torchrl.training.collect import make_collector, sync_weights
 from atc_torchrl.utils.report import emit_result, setup_logging
 
 
-def time_setup(env_cfg, actor, workers, episodes, steps, iterations, backend="local"):
+def time_setup(env_cfg, actor, workers, episodes, steps, iterations, backend="local", method="auto"):
     t0 = time.perf_counter()
     collector, _ = make_collector(env_cfg, actor, workers, episodes // max(workers, 1), steps, seed=0,
-                                  backend=backend)
+                                  backend=backend, method=method)
     try:
         it = iter(collector)
         next(it)  # untimed: start-up and the first batch
@@ -60,6 +61,7 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=128, help="decisions per stream per batch")
     p.add_argument("--iterations", type=int, default=4, help="timed batches per setup")
     p.add_argument("--workers", default="1,2,4", help="worker-process counts (MultiSyncCollector)")
+    p.add_argument("--start-methods", default="fork,spawn", help="collector.start_method of the worker rows")
     p.add_argument("--ray-workers", type=int, default=2, help="Ray remote collectors")
     p.add_argument("--no-ray", action="store_true")
     p.add_argument("--threads", type=int, default=1, help="the learner's torch threads")
@@ -69,22 +71,24 @@ def main(argv=None):
     torch.set_num_threads(a.threads)
     env_cfg = asdict(EnvConfig(case=a.case, aircraft=a.aircraft, compile=False))
     actor, _ = make_actor_critic("d2mav_a")
-    setups = [("in-process", 0, "local")] + [(f"{w} worker processes", w, "local") for w in map(int, a.workers.split(","))]
+    setups = [("in-process", 0, "local", "auto")] + [(f"{w} worker processes, {m}", w, "local", m)
+                                                    for w in map(int, a.workers.split(","))
+                                                    for m in a.start_methods.split(",")]
     if a.no_ray:
         pass
     elif importlib.util.find_spec("ray") is None:
         log.info("Ray rows skipped: the ray extra is not installed (pip install -e \".[ray]\")")
     else:
-        setups.append((f"ray, {a.ray_workers} remote collectors", a.ray_workers, "ray"))
+        setups.append((f"ray, {a.ray_workers} remote collectors", a.ray_workers, "ray", "auto"))
     load = os.getloadavg()[0]
     log.info("case %s, %d aircraft, %d streams x %d steps a batch, %d timed batches; %d cores, load %.2f",
              a.case, a.aircraft, a.episodes, a.steps, a.iterations, os.cpu_count(), load)
     rows = []
-    for name, workers, backend in setups:
+    for name, workers, backend, method in setups:
         if a.episodes % max(workers, 1):
             raise SystemExit(f"error: --episodes {a.episodes} is not divisible by {workers} workers")
-        row = {"setup": name, "workers": workers, "backend": backend,
-               **time_setup(env_cfg, actor, workers, a.episodes, a.steps, a.iterations, backend)}
+        row = {"setup": name, "workers": workers, "backend": backend, "start_method": method,
+               **time_setup(env_cfg, actor, workers, a.episodes, a.steps, a.iterations, backend, method)}
         rows.append(row)
     base = rows[0]
     log.info("%-30s %10s %8s %12s %8s %8s", "setup", "episodes/s", "ratio", "env-steps/s", "ratio", "start s")

@@ -10,11 +10,13 @@ logging.getLogger("torchrl").setLevel(logging.WARNING)  # check_env_specs logs a
 
 
 @pytest.fixture
-def project_log(caplog, monkeypatch):
+def project_log(caplog):
     """caplog listening to the project's logger for the whole test, at INFO: that logger does not propagate
     (utils/report.py gives it a stderr handler of its own), so caplog's root handler never sees it."""
     log = logging.getLogger("atc_torchrl")
-    monkeypatch.setattr(log, "level", logging.INFO)
+    level = log.level
+    log.setLevel(logging.INFO)  # not the bare attribute: setLevel also clears the logger's cached isEnabledFor
     log.addHandler(caplog.handler)
     yield caplog
     log.removeHandler(caplog.handler)
+    log.setLevel(level)

@@ -7,9 +7,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from atc_torchrl.checkpoint import load_checkpoint
 from atc_torchrl.errors import ConfigError
 from atc_torchrl.models import make_actor_critic
-from atc_torchrl.training.collect import make_collector
+from atc_torchrl.training.collect import make_collector, worker_start_method
 from atc_torchrl.training.trainer import train
 from tests.test_training import CROSS, ROOT, config
 
@@ -62,3 +63,22 @@ def test_resume_from_a_weights_only_policy_file_names_init_from(tmp_path):
         train(config(*CROSS, "train.iterations=1", f"resume={small}"), tmp_path / "resumed")
     result = train(config(*CROSS, "train.iterations=1", f"init_from={small}"), tmp_path / "init")
     assert result["iterations"] == 1
+
+
+def test_workers_fork_on_the_fast_simulator_and_spawn_for_bluesky():
+    """collector.start_method=auto: forked workers start at once; BlueSky keeps its simulator per spawned
+    process (a GPU run spawns too: CUDA cannot be used in a forked child); a set method is kept."""
+    assert worker_start_method("auto", "vector") == ("spawn" if torch.cuda.is_initialized() else "fork")
+    assert worker_start_method("auto", "bluesky") == "spawn"
+    assert worker_start_method("spawn", "vector") == "spawn" and worker_start_method("fork", "bluesky") == "fork"
+
+
+def test_spawned_workers_train_like_forked_ones(tmp_path):
+    """The two start methods give the same run: the workers seed themselves from the run seed."""
+    runs = {m: train(config("collector.workers=2", "train.iterations=1", f"collector.start_method={m}"),
+                     tmp_path / m) for m in ("fork", "spawn")}
+    assert runs["fork"]["iterations"] == runs["spawn"]["iterations"] == 1
+    fork, spawn = (load_checkpoint(tmp_path / m / "checkpoints" / "last.pt") for m in ("fork", "spawn"))
+    assert fork["counters"]["frames"] == spawn["counters"]["frames"] > 0
+    for k in fork["loss"]:
+        torch.testing.assert_close(fork["loss"][k], spawn["loss"][k], rtol=0, atol=0, msg=k)

@@ -61,6 +61,7 @@ class TrainPy:
             self.proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=out, stderr=err,
                                          start_new_session=True)  # its own process group: train.py + workers
         self.seen_children: set[int] = set()
+        self._cmdline = b""  # train.py's command line, which a forked worker has too (read once exec is done)
         STARTED.append(self)
 
     @property
@@ -101,10 +102,16 @@ class TrainPy:
         self.seen_children.update(pids)
         return pids
 
+    def is_worker(self, pid: int) -> bool:
+        """A collector worker: forked (train.py's own command line; collector.start_method=auto on the fast
+        simulator) or spawned (`spawn_main` on its command line); not the resource tracker, another child."""
+        self._cmdline = self._cmdline or cmdline(self.proc.pid)
+        line = cmdline(pid)
+        return b"spawn_main" in line or (bool(line) and line == self._cmdline)
+
     def workers(self) -> list[int]:
-        """The collector's worker processes (spawned: `spawn_main` on their command line; not the resource
-        tracker, the other child of a process that spawns)."""
-        return sorted(p for p in self.children() if b"spawn_main" in cmdline(p))
+        """The collector's worker processes."""
+        return sorted(p for p in self.children() if self.is_worker(p))
 
     def kill_all(self):
         if self.proc.poll() is None:  # still running: its process group is certainly ours
@@ -112,7 +119,7 @@ class TrainPy:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
         for pid in self.seen_children:
-            if alive(pid) and b"spawn_main" in cmdline(pid):  # still our worker (not a reused pid)
+            if alive(pid) and self.is_worker(pid):  # still our worker (not a reused pid)
                 kill(pid, signal.SIGKILL)
 
 
@@ -378,6 +385,8 @@ BAD = [
     ("checkpoint.select_episodes=-1", "error: checkpoint.select_episodes = -1: must be a non-negative integer"),
     ("checkpoint.select_every=0", "error: checkpoint.select_every = 0: must be a positive integer"),
     ("collector.parallel_episodes=0", "error: collector.parallel_episodes = 0: must be a positive integer"),
+    ("collector.start_method=thread",
+     "error: collector.start_method='thread': choose one of auto, fork, spawn, forkserver"),
     ("env.aircraft=abc", "error: Error merging override env.aircraft=abc"),
     ("env.nope=1", "error: Could not override 'env.nope'"),
     ("hydra.run.dir=<file>/run", "error: the run directory (hydra.run.dir) <file>/run cannot be created"),

@@ -4,6 +4,8 @@ protocol, batches of E whole episodes (WholeEpisodes)."""
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing as mp
 import os
 import signal
 from dataclasses import asdict
@@ -18,7 +20,7 @@ from atc_torchrl.utils.seeding import derive_seed
 
 
 class EnvMaker:
-    """A picklable constructor of one process's environment (worker processes are spawned).
+    """A picklable constructor of one process's environment (for spawned worker processes; forked ones inherit it).
 
     In a worker it also seeds that process's torch RNG, which the policy's action sampling draws from, from
     the run seed and the worker index: runs with worker processes are reproducible. Workers ignore SIGINT:
@@ -36,13 +38,33 @@ class EnvMaker:
         return make_env(num_envs=self.num_envs, seed=env_seed, device=self.device, **self.env_cfg)
 
 
+def worker_start_method(method: str, simulator: str) -> str:
+    """collector.start_method -> the multiprocessing start method of the collector's workers (auto: fork when
+    that is safe here, spawn otherwise; CollectorConfig.start_method says why)."""
+    if method != "auto":
+        return method
+    return "fork" if simulator == "vector" and not torch.cuda.is_initialized() else "spawn"
+
+
+@contextlib.contextmanager
+def start_method(method: str):
+    """Processes started inside use `method`. TorchRL 0.14's MultiSyncCollector takes the process-wide start
+    method (it has no argument for it), so set that for the collector's start and put the previous one back."""
+    before = mp.get_start_method(allow_none=True)
+    mp.set_start_method(method, force=True)
+    try:
+        yield
+    finally:
+        mp.set_start_method(before, force=True)
+
+
 def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: int, seed: int,
                    whole_episodes: bool = False, backend: str = "local", ray_address: str | None = None,
-                   ray_num_cpus: int | None = None, device="cpu"):
+                   ray_num_cpus: int | None = None, device="cpu", method: str = "auto"):
     """-> (collector, the in-process env whose episodes a checkpoint can carry, or None). A batch comes back
     as [workers * envs, steps], or [envs, longest episode] with whole_episodes; backend="ray" runs the
     workers as Ray remote collectors (ray_collect.py). device: the in-process env's (workers = 0; the
-    policy is already there), and the batch's."""
+    policy is already there), and the batch's. method: collector.start_method of local workers."""
     env_cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
     if whole_episodes:  # every batch starts fresh episodes: nothing in flight for a checkpoint to carry
         return WholeEpisodes(EnvMaker(env_cfg, envs_per_worker, seed, device=device)(), policy), None
@@ -61,14 +83,16 @@ def make_collector(env_cfg, policy, workers: int, envs_per_worker: int, steps: i
         return make_ray_collector(makers, policy, workers * envs_per_worker * steps, ray_address, ray_num_cpus), None
     # Spawned workers wait for their first weights for WEIGHT_SYNC_TIMEOUT s (torchrl 0.14: 60 s; a second
     # constant, TORCHRL_WEIGHT_SYNC_TIMEOUT, 120 s); 30 workers importing torch on 2 cores take longer than
-    # that to start. Workers read both when they import torchrl, after this process has set them.
+    # that to start. Spawned workers read both when they import torchrl, after this process has set them
+    # (forked ones start at once and keep this process's values).
     for var in ("WEIGHT_SYNC_TIMEOUT", "TORCHRL_WEIGHT_SYNC_TIMEOUT"):
         os.environ.setdefault(var, str(max(120, 30 * workers)))
     threads = torch.get_num_threads()
-    collector = MultiSyncCollector(
-        makers, policy, frames_per_batch=workers * envs_per_worker * steps, total_frames=-1, cat_results="stack",
-        auto_register_policy_transforms=False,
-    )
+    with start_method(worker_start_method(method, env_cfg.get("simulator", "vector"))):
+        collector = MultiSyncCollector(
+            makers, policy, frames_per_batch=workers * envs_per_worker * steps, total_frames=-1,
+            cat_results="stack", auto_register_policy_transforms=False,
+        )
     torch.set_num_threads(threads)  # MultiSyncCollector lowers the learner's thread count; set it back
     return collector, None
 

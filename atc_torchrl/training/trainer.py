@@ -146,12 +146,12 @@ class Trainer:
         self._next_select = (self.tracker.episodes // every + 1) * every
         self.failure_file = self.run_dir / "worker_failure.txt"
         self.failure_file.unlink(missing_ok=True)
-        os.environ[WorkerFailure.FILE_VAR] = str(self.failure_file)  # spawned workers inherit it
+        os.environ[WorkerFailure.FILE_VAR] = str(self.failure_file)  # worker processes inherit it
         c = cfg.collector
         self.collector, self.env = make_collector(cfg.env, self.actor, c.workers, c.envs_per_process, c.steps, cfg.seed,
                                                   whole_episodes=c.whole_episodes, backend=c.backend,
                                                   ray_address=c.ray_address, ray_num_cpus=c.ray_num_cpus,
-                                                  device=self.device)
+                                                  device=self.device, method=c.start_method)
         self._restore_episodes()
         (self.run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
         self.loggers = make_loggers(cfg.logger, self.run_dir, self.run_dir.name)
