@@ -27,7 +27,9 @@ hydra:
       override_dirname:  # also ${hydra.job.override_dirname}'s (which matches exclude_keys exactly, not as patterns)
         kv_sep: "="
         item_sep: ","
-        exclude_keys: [threads, collector.threads, env.compile, "logger.*", "checkpoint.*", "hydra.*"]  # fnmatch patterns: noise
+        # fnmatch patterns of what does not change a run's results: noise in its name
+        exclude_keys: [threads, collector.threads, collector.start_method, env.compile, "logger.*", "checkpoint.*",
+                       "hydra.*"]
   callbacks:
     swept_names:  # overrides a sweep holds constant join exclude_keys: the names show the swept values
       _target_: atc_torchrl.sweeps.SweptNames
