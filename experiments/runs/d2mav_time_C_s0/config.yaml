@@ -57,6 +57,7 @@ collector:
   ray_address: null
   ray_num_cpus: null
   threads: 1
+  start_method: auto
 logger:
   csv: true
   tensorboard: false
