@@ -23,6 +23,7 @@ from dataclasses import asdict
 
 import torch
 
+from atc_torchrl.config import START_METHODS
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.training.collect import make_collector, sync_weights
@@ -71,9 +72,12 @@ def main(argv=None):
     torch.set_num_threads(a.threads)
     env_cfg = asdict(EnvConfig(case=a.case, aircraft=a.aircraft, compile=False))
     actor, _ = make_actor_critic("d2mav_a")
+    methods = a.start_methods.split(",")
+    if set(methods) - set(START_METHODS):
+        raise SystemExit(f"error: --start-methods {a.start_methods}: choose among {', '.join(START_METHODS)}")
     setups = [("in-process", 0, "local", "auto")] + [(f"{w} worker processes, {m}", w, "local", m)
                                                     for w in map(int, a.workers.split(","))
-                                                    for m in a.start_methods.split(",")]
+                                                    for m in methods]
     if a.no_ray:
         pass
     elif importlib.util.find_spec("ray") is None:

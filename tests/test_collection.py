@@ -12,7 +12,7 @@ from atc_torchrl.errors import ConfigError
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.training.collect import make_collector, worker_start_method
 from atc_torchrl.training.trainer import train
-from tests.test_training import CROSS, ROOT, config
+from tests.test_training import CROSS, ROOT, assert_identical, config
 
 CROSS_ENV = {"case": str(ROOT / "tests" / "data" / "cross.yaml"), "aircraft": 4, "compile": False}
 
@@ -80,5 +80,4 @@ def test_spawned_workers_train_like_forked_ones(tmp_path):
     assert runs["fork"]["iterations"] == runs["spawn"]["iterations"] == 1
     fork, spawn = (load_checkpoint(tmp_path / m / "checkpoints" / "last.pt") for m in ("fork", "spawn"))
     assert fork["counters"]["frames"] == spawn["counters"]["frames"] > 0
-    for k in fork["loss"]:
-        torch.testing.assert_close(fork["loss"][k], spawn["loss"][k], rtol=0, atol=0, msg=k)
+    assert_identical(fork["loss"], spawn["loss"], "loss")
