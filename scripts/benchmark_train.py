@@ -37,6 +37,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing too
 
+from atc_torchrl.training.hooks import Hook  # noqa: E402
 from atc_torchrl.utils.hardware import native_bf16, synchronize, use_bf16  # noqa: E402
 from atc_torchrl.utils.report import emit_result, setup_logging  # noqa: E402
 
@@ -85,8 +86,8 @@ def d2mav_a_flops(model: dict, k: float) -> float:
 
 
 # ----- instrumented run ------------------------------------------------------------------------------------
-class Probe:
-    """A trainer hook (atc_torchrl/training/trainer.py): times the collect, advantages (GAE) and update phases
+class Probe(Hook):
+    """A trainer hook (atc_torchrl/training/hooks.py): times the collect, advantages (GAE) and update phases
     of every iteration and records the shapes of their work; a global forward hook counts every call of the
     network, attributed to the phase the trainer is in."""
 
@@ -213,7 +214,7 @@ def main():
     if device.type == "cuda" or native_bf16() or bf16:
         peak["bf16"] = matmul_rate(torch.bfloat16, device=device)
         log.info("  fp32 %.1f GFLOP/s, bf16 %.1f GFLOP/s", peak["fp32"], peak["bf16"])
-    else:  # emulated bf16 runs at ~2 GFLOP/s: timing it would take minutes and say nothing useful
+    else:  # emulated bf16 is far slower than fp32: timing it would take minutes and say nothing useful
         log.info("  fp32 %.1f GFLOP/s; this CPU has no native bf16 (no AMX / AVX512-BF16): bf16 not timed",
                  peak["fp32"])
 

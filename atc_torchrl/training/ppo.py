@@ -2,7 +2,7 @@
 
 Only agent-steps of active aircraft are trained on: the batch [E, T, M] is compacted to its N valid entries
 before the epochs, and each minibatch's intruder padding is trimmed to its largest real intruder count. The
-network then does no work for empty slots or padding (on case A about 2/3 of the slots are empty).
+network then does no work for empty slots or padding (most of the slots, on the paper's cases).
 """
 
 from __future__ import annotations
