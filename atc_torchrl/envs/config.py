@@ -6,9 +6,9 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Dict, Optional
 
+from atc_torchrl.envs.simulators import SIMULATORS
 from atc_torchrl.errors import ConfigError
 
-SIMULATORS = ("vector", "bluesky")  # atc_torchrl/envs/simulators.py
 LOS_MODES = ("continuous", "instant_relevant")
 ON_LOS = ("remove", "continue")
 
@@ -54,7 +54,9 @@ class BlueSkyConfig:
 
 @dataclass
 class EnvConfig:
-    simulator: str = "vector"  # vector: the fast batched simulator; bluesky: BlueSky flies it (one episode a process)
+    # a name of the simulator registry (envs/simulators.py). vector: the fast batched simulator; bluesky:
+    # BlueSky flies it (one episode a process)
+    simulator: str = "vector"
     case: str = "A"  # A, B, C, D (one of A/B/C per episode) or a path to a sector YAML file
     aircraft: int = 30  # aircraft per episode (the paper: 30; the scaling study 10..100)
     step_s: float = 12.0  # decision interval (s)
@@ -69,8 +71,8 @@ class EnvConfig:
     max_intruders: int = 20  # K: intruder slots per ownship; the closest K are kept, overflow is counted
     performance: str = "legacy"  # legacy (authors) or openap: see atc_torchrl/sim/dynamics.py
     dynamics: Dict[str, float] = field(default_factory=dict)  # overrides of the performance model's constants
-    # torch.compile the pairwise hot path (fuses ~100 elementwise ops into a few kernels; ~10x at E=1024).
-    # Costs a one-time compile per process and shape (seconds, cached on disk); worth it for long runs.
+    # torch.compile the pairwise hot path (fuses its elementwise ops into a few kernels). Costs a one-time
+    # compile per process and shape (cached on disk); worth it for long runs (docs/benchmarks.md).
     # auto: when a process runs >= 16 episodes side by side.
     compile: Any = "auto"
     # No host round trip per step (the GPU path): full-width graphs instead of compaction to the active
@@ -107,7 +109,7 @@ class EnvConfig:
         if self.sync_free not in (True, False, "auto"):
             raise ConfigError(f"env.sync_free = {self.sync_free!r}: must be true, false or auto")
         if self.simulator not in SIMULATORS:
-            raise ConfigError(f"env.simulator = {self.simulator!r}: choose one of {SIMULATORS}")
+            raise ConfigError(f"env.simulator = {self.simulator!r}: choose one of {tuple(SIMULATORS)}")
         bdt = self.bluesky.dt_s
         if not (isinstance(bdt, (int, float)) and 0 < bdt <= self.step_s and abs(self.step_s / bdt - round(self.step_s / bdt)) < 1e-9):
             raise ConfigError(f"env.bluesky.dt_s = {bdt!r}: must divide env.step_s ({self.step_s} s), e.g. 1 or 12")

@@ -6,7 +6,7 @@ This catches a loss of separation between two decision instants, which instant c
 (An aircraft turning at a polyline waypoint within the step cuts that corner by well under 0.1 nm.)
 
 Hot-path functions take and return float masks (1.0 = True): compiled CPU kernels vectorise float loads and
-stores but not bool ones (measured: a bool [1024, 30, 30] output costs ~30x a float one).
+stores but not bool ones.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def compact(active: torch.Tensor, w: int):
 
 def expand_rows(values: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, m: int, fill=0.0):
     """[E, w, ...] rows at compacted columns -> [E, M, ...] rows at their slots, `fill` elsewhere (a scatter
-    into a spare row for the invalid columns; measured faster here than gathering every output row)."""
+    into a spare row for the invalid columns, rather than a gather of every output row)."""
     e, w = index.shape
     rows = torch.where(valid, index + m * torch.arange(e, device=index.device).unsqueeze(-1), e * m)  # spare: e*m
     out = torch.full((e * m + 1, *values.shape[2:]), fill, dtype=values.dtype, device=values.device)

@@ -1,6 +1,7 @@
 """The registry of simulators (env.simulator): name -> constructor of a `Simulator` (atc_torchrl/sim/base.py).
 
-A new simulator is one entry here. BlueSky is imported only when asked for (it is an optional extra).
+A new simulator is one entry here: env.simulator accepts the names of SIMULATORS (envs/config.py reads them).
+BlueSky is imported only when asked for (it is an optional extra).
 """
 
 from __future__ import annotations

@@ -36,8 +36,7 @@ REFEREE_KEYS = ("bluesky_los_pairs", "bluesky_los_aircraft")
 RESOLUTIONS = ("none", "mvp_speed")  # env.bluesky.resolution (atc_torchrl/envs/config.py)
 # resolution = "mvp_speed": BlueSky's MVP on its CD's conflicts (the referee's zone, los_nm), speed only.
 # RFACH (MVP aims for this x the zone) and DTLOOK (look-ahead): BlueSky's defaults, stated so that a scenario
-# file replays them whatever the replaying BlueSky's settings. (RFACH 1.2 did no better: on case C's first
-# 10 evaluation episodes 1 LOS pair, in the project's continuous count, against none at 1.01.)
+# file replays them whatever the replaying BlueSky's settings.
 MVP_RFACH, MVP_DTLOOK_S = 1.01, 300.0
 MVP_COMMANDS = ("RESO MVP", "RMETHV OFF", "RMETHH SPD", f"RFACH {MVP_RFACH:g}", f"DTLOOK {MVP_DTLOOK_S:g}")
 
@@ -56,7 +55,7 @@ _STATE = {"bs": None, "owner": None, "echo": []}
 
 
 def _bluesky(workdir: Path | None = None):
-    """The initialised `bluesky` module of this process (the first call takes ~7 s, ~12 s with a cold cache)."""
+    """The initialised `bluesky` module of this process (the first call takes seconds: BlueSky's own init)."""
     if _STATE["bs"] is not None:
         return _STATE["bs"]
     # BlueSky prints its load messages: they go to stderr (stdout carries results).
