@@ -48,6 +48,27 @@ def save_checkpoint(path: str | Path, payload: dict) -> Path:
     return path
 
 
+# A weights-only file (a shipped policy, a finished job's weights/last.pt): the run's config, its network
+# weights (`loss`: actor and critic, so that init_from= starts a run from it), counters and episode record;
+# no optimiser, RNG streams or episodes in flight, so it evaluates and starts runs but cannot resume=.
+WEIGHTS_ONLY = ("config", "loss", "counters", "tracker")
+
+
+def weights_only(payload: dict, path) -> dict:
+    """The weights-only part of a checkpoint written by training (the same tensors, not copies)."""
+    missing = [k for k in WEIGHTS_ONLY if k not in payload]
+    if missing:
+        raise ConfigError(f"checkpoint {path}: lacks {', '.join(missing)}; give a checkpoint written by training")
+    return {k: payload[k] for k in WEIGHTS_ONLY}
+
+
+def same_weights(a: dict, b: dict) -> bool:
+    """Whether two state dicts hold the same tensors bit for bit (names, dtypes, shapes and values)."""
+    return a.keys() == b.keys() and all(
+        torch.is_tensor(a[k]) and torch.is_tensor(b[k]) and a[k].dtype == b[k].dtype and torch.equal(a[k], b[k])
+        for k in a)
+
+
 def load_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():

@@ -39,7 +39,7 @@ def _positive(prefix: str, name: str, v, integer: bool = False, zero: bool = Fal
 class ModelConfig:
     """The policy network (atc_torchrl/models). A field a model does not take is unused by it."""
 
-    name: str = "d2mav_a"  # d2mav_a (attention), d2mav / d2mav_time (LSTM), d2ma / d2ma_time (N closest)
+    name: str = "d2mav_a"  # a network of models/registry.py: d2mav_a (attention), d2mav / d2mav_time (LSTM), ...
     enc_dim: int = 128  # ownship / intruder encoder width (the paper's)
     hidden_dim: int = 256  # trunk width (the paper's)
     attn_dim: Optional[int] = None  # d2mav_a: attention output width; null = enc_dim
@@ -47,10 +47,9 @@ class ModelConfig:
     n_closest: int = 5  # d2ma: intruders seen (the N closest)
 
     def __post_init__(self):
-        from atc_torchrl.models.policy import NETS
+        from atc_torchrl.models.registry import network
 
-        if self.name not in NETS:
-            raise ConfigError(f"model.name = {self.name!r}: unknown; choose one of {sorted(NETS)}")
+        network(self.name)  # an unknown name is one ConfigError listing the registered ones
         for name in ("enc_dim", "hidden_dim", "lstm_dim", "n_closest"):
             _positive("model", name, getattr(self, name), integer=True)
         _positive("model", "attn_dim", self.attn_dim, integer=True, allow_none=True)
@@ -59,9 +58,9 @@ class ModelConfig:
         """The constructor arguments of this model's network (the fields its class takes)."""
         import inspect
 
-        from atc_torchrl.models.policy import NETS
+        from atc_torchrl.models.registry import network
 
-        params = inspect.signature(NETS[self.name][0].__init__).parameters
+        params = inspect.signature(network(self.name).cls.__init__).parameters
         return {k: v for k, v in asdict(self).items() if k in params}
 
 
@@ -69,23 +68,20 @@ class ModelConfig:
 class AlgoConfig:
     """PPO. The paper's values unless marked "ours" (the paper gives none; docs/reference/paper_results.yaml)."""
 
-    # ours: 1e-3 with 4 epochs; the paper's 1e-4 with 2 epochs moved the policy too little per update (KL ~6e-4,
-    # clip fraction ~0) and sat on the hold-everything plateau; case A then converged at episode 395, not
-    # ~3,900 (docs/tuning.md)
+    # ours: 1e-3 with 4 epochs; the paper's 1e-4 with 2 epochs moved the policy too little per update and sat on
+    # the hold-everything plateau (docs/tuning.md)
     lr: float = 1.0e-3
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_epsilon: float = 0.2
     entropy_coef: float = 1.0e-4
-    critic_coef: float = 0.5  # ours: 1.0 destabilised case A after ~900 episodes (README, Results)
+    critic_coef: float = 0.5  # ours: 1.0 destabilised case A (docs/tuning.md)
     critic_loss: str = "l2"  # the paper's squared advantage (torchrl defaults to smooth_l1)
     epochs: int = 4  # ours (docs/tuning.md); with critic_coef 1.0, 4 epochs had collapsed on case A
     minibatch_size: int = 4096  # ours: agent-steps per minibatch
     max_grad_norm: float = 1.0  # ours
     # ours: bfloat16 autocast for the network in the update (the output layer in fp32); "auto" = where the CPU
-    # multiplies bf16 in hardware (AMX / AVX512-BF16). Off by default: not shown to learn as fp32 does (a
-    # bf16 case-A run converged at episode 576, but its final policy scored 27.8 sampled on 200 fresh
-    # episodes, where fp32 runs scored >= 29.99; README, Results)
+    # multiplies bf16 in hardware (AMX / AVX512-BF16). Off by default: not shown to learn as fp32 does (RESULTS.md)
     bf16: Any = False
     max_bad_steps: int = 5  # non-finite losses or gradients in a row (each step skipped) before the run stops
 
@@ -130,11 +126,11 @@ class CollectorConfig:
     ray_address: Optional[str] = None
     ray_num_cpus: Optional[int] = None  # the local Ray's CPUs (null = this machine's cores, at least `workers`)
     # torch threads while this process collects (the learner's `threads` in the update): collection is many
-    # small ops, which more threads slow down (D2MAV-Time, case C, 2-core CPU: 7.2 s per batch at 1 thread,
-    # 17.8 s at 2, scripts/benchmark_train.py); workers > 0 collect in processes of one thread each
+    # small ops, which more threads slow down (docs/benchmarks.md); workers > 0 collect in processes of one
+    # thread each
     threads: int = 1
     # how workers > 0 start: auto = fork for the fast simulator when CUDA is not in use in this process (a
-    # worker is ready in well under a second instead of importing torch and torchrl for 8 s on a 2-core CPU),
+    # worker is ready at once instead of importing torch and torchrl anew),
     # spawn otherwise (BlueSky's per-process simulator state; CUDA cannot be used in a forked child)
     start_method: str = "auto"
 
@@ -226,8 +222,7 @@ class CheckpointConfig:
 
     every: int = 10  # iterations between checkpoints/last.pt; 0 = only at the end (best.pt on every new best)
     # training episodes between selections (the first once convergence.window episodes were played), plus one
-    # on the final weights. One selection (50 case-A episodes in each mode, one thread) took 12-15 s on a shared
-    # 2-core machine that trained 0.87 episodes/s there: ~12 training episodes, 2-3 % of the time at 500
+    # on the final weights; at 500 the selections take a few percent of the training time
     select_every: int = 500
     # fresh episodes per selection, in each mode (up to 50 side by side); 0 = no selection: best.pt = the weights
     # that played the best convergence.window-episode training rolling score (the rule before selection). With

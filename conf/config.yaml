@@ -32,6 +32,6 @@ hydra:
                        "hydra.*"]
   callbacks:
     swept_names:  # overrides a sweep holds constant join exclude_keys: the names show the swept values
-      _target_: atc_torchrl.sweeps.SweptNames
+      _target_: atc_torchrl.commands.sweeps.SweptNames
     sweep_summary:  # summary.csv, summary.md, learning_curves.png in the sweep dir when a sweep ends
-      _target_: atc_torchrl.sweeps.SweepSummary
+      _target_: atc_torchrl.commands.sweeps.SweepSummary

@@ -1,5 +1,6 @@
-"""Mean scores of the scripted references (random, always-hold and the rule-based scheduler of
-atc_torchrl/models/rules.py) on each case, beside the paper's random row.
+"""Mean scores of the scripted policies of atc_torchrl/models/registry.py that fly the fast simulator
+(random, always-hold, the rule-based scheduler of models/rules.py, ...) on each case, beside the paper's
+random row.
 
     python scripts/baseline_scores.py --episodes 200
     python scripts/baseline_scores.py --episodes 200 --policies rules     # one of them
@@ -15,11 +16,11 @@ import torch
 import yaml
 
 from atc_torchrl import make_env
-from atc_torchrl.evaluation.rollout import ConstantPolicy, play, summarize
-from atc_torchrl.models import RandomPolicy, RulesPolicy
+from atc_torchrl.evaluation.rollout import play, summarize
+from atc_torchrl.models.registry import SCRIPTED
 from atc_torchrl.utils.report import emit_result, setup_logging
 
-POLICIES = ("random", "hold", "rules")
+POLICIES = tuple(name for name, p in SCRIPTED.items() if p.simulator is None)  # mvp needs BlueSky
 PAPER = Path(__file__).resolve().parents[1] / "docs" / "reference" / "paper_results.yaml"
 
 
@@ -42,7 +43,7 @@ def main():
     result = {}
     for case in a.cases.split(","):
         row = {}
-        policies = {"random": RandomPolicy(seed=a.seed), "hold": ConstantPolicy(1), "rules": RulesPolicy()}
+        policies = {name: SCRIPTED[name].build(a.seed) for name in names}  # random: its actions from a.seed
         for name in names:
             env = make_env(case, num_envs=min(a.num_envs, a.episodes), aircraft=a.aircraft, seed=a.seed)
             row[name] = summarize(play(env, policies[name], a.episodes, desc=f"{case} {name}"))

@@ -118,8 +118,7 @@ def main():
     p.add_argument("--aircraft", type=int, default=30)
     p.add_argument("--threads", type=int, default=os.cpu_count(),
                    help="torch threads (default: every core; on a machine that others load, use 1: the compiled "
-                        "kernels' OpenMP threads wait for each other, measured 4-5x slower with 2 threads under a "
-                        "load of ~3 on 2 cores)")
+                        "kernels' OpenMP threads wait for each other; docs/benchmarks.md)")
     p.add_argument("--no-compile", action="store_true", help="eager only (default: compiled where env.compile=auto "
                                                              "compiles, E >= 16)")
     p.add_argument("--backends", default="vector,bluesky", help="vector, bluesky or both")

@@ -6,7 +6,7 @@ agent-step, compares its attention weights with the N intruders that D2MA (sorte
 share of agent-steps with more than N intruders, and the attention mass on each baseline's N picks (1.0 = the
 baseline sees everything the attention uses).
 
-    python scripts/intruder_coverage.py experiments/runs/d2mav_a_{A,B,C}_s0/checkpoints/last.pt --episodes 50
+    python scripts/intruder_coverage.py experiments/runs/d2mav_a_{A,B,C}_s0/weights/last.pt --episodes 50
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Evaluate any policy on fresh episodes: the library function behind the evaluation CLI and training's
-final evaluation. `python -m atc_torchrl.evaluate` (atc_torchrl/evaluation/cli.py) is the command.
+final evaluation. `python -m atc_torchrl evaluate` (atc_torchrl/commands/evaluate.py) is the command.
 
 Episodes come from the seed stream derive_seed(seed, "eval"), which training never uses; with workers > 1
 each worker process plays its own stream "eval/1", "eval/2", ... (BlueSky flies one episode per process).

@@ -11,24 +11,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm import tqdm
 
+from atc_torchrl.models.baselines import ConstantPolicy  # noqa: F401 (the always-hold floor, imported from here too)
 from atc_torchrl.sim.base import HOLD
 
 log = logging.getLogger("atc_torchrl")
 PROGRESS_S = 60.0  # without a progress bar: a line every PROGRESS_S seconds (long BlueSky evaluations)
 PROGRESS_LINE = re.compile(r": \d+ / \d+ episodes, \d+ s$")  # the end of those lines (experiments pass them on)
-
-
-class ConstantPolicy(TensorDictModuleBase):
-    """Every aircraft always gives the same advisory; action 1 (hold) is the always-hold floor."""
-
-    def __init__(self, action: int = 1):
-        super().__init__()
-        self.action = action
-        self.in_keys, self.out_keys = [("agents", "mask")], [("agents", "action")]
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        td.set(("agents", "action"), torch.full_like(td.get(("agents", "mask")), self.action, dtype=torch.long))
-        return td
 
 
 @torch.no_grad()

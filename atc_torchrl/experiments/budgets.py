@@ -2,8 +2,8 @@
 
 Every variant of a case gets the same training episode budget. The full budget is at least 3x what our
 D2MAV-A needs on this machine (case A: median 1,076 episodes over 3 seeds, so 4,000; B: median 2,212, so
-7,000; C: 1,198 in the one-hour seed-0 run, so 4,000; D: the transfer study,
-4,000, 4x the paper's 908 from C's weights). A variant that has not converged by then is reported "not within N" with its final
+7,000; C: 1,198 in the one-hour seed-0 run, so 4,000; D: the transfer study, 4,000, 4x the paper's 908
+from C's weights). A variant that has not converged by then is reported "not within N" with its final
 rolling score, as the paper reports 100k. The tiny budget exercises every experiment end to end in seconds
 (tests/test_experiments.py): its numbers mean nothing.
 """
@@ -13,10 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-VARIANTS = ("d2mav_a", "d2mav", "d2ma", "d2mav_time", "d2ma_time")  # conf/model/<name>.yaml
+from atc_torchrl.models.registry import NETWORKS, PAPER_NAME  # noqa: F401 (PAPER_NAME: the experiments' labels)
+
+VARIANTS = tuple(NETWORKS)  # every registered network (conf/model/<name>.yaml), in the registry's order
 CASES = ("A", "B", "C")  # the cases of the performance, convergence, scaling, actions and referee studies
-PAPER_NAME = {"d2mav_a": "D2MAV-A", "d2mav": "D2MAV", "d2ma": "D2MA", "d2mav_time": "D2MAV-Time",
-              "d2ma_time": "D2MA-Time", "random": "Random"}  # the names in docs/reference/paper_results.yaml
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class Budget:
     aircraft: int  # env.aircraft: aircraft per episode in training and the scripted floors
     window: int  # convergence.window: the rolling window of the rule and of the curves
     train: tuple = ()  # extra training overrides (Hydra syntax, conf/)
-    eval: tuple = ()  # extra evaluation arguments (python -m atc_torchrl.evaluate syntax)
+    eval: tuple = ()  # extra evaluation arguments (python -m atc_torchrl evaluate syntax)
     referee_episodes: int = 200  # BlueSky episodes per case (and mode)
     referee_mode: str = "both"
     referee: tuple = ()  # extra arguments of the BlueSky evaluations
@@ -70,7 +70,7 @@ BUDGETS = {
 
 @dataclass(frozen=True)
 class Options:
-    """What one command asks for (python -m atc_torchrl.experiments NAME ...)."""
+    """What one command asks for (python -m atc_torchrl experiments NAME ...)."""
 
     budget: Budget
     out: Path
@@ -92,4 +92,4 @@ class Options:
         return RewardConfig().psi if variant == "d2mav_a" else self.psi_baselines
 
     def command(self, name: str) -> str:
-        return "python -m atc_torchrl.experiments " + " ".join([name, *self.argv])
+        return "python -m atc_torchrl experiments " + " ".join([name, *self.argv])

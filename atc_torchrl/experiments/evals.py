@@ -1,4 +1,4 @@
-"""Evaluations: each one a `python -m atc_torchrl.evaluate` command line, run through that CLI (in this
+"""Evaluations: each one a `python -m atc_torchrl evaluate` command line, run through that CLI (in this
 process or a worker), its result kept in <out>/evals/<label>/ (result.json, episodes.csv, args.json).
 
 An evaluation is done when its args.json records the same arguments and the same training iteration of the
@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from atc_torchrl.experiments.budgets import Options
-from atc_torchrl.experiments.jobs import Job, job_result, load_result, run_dir
+from atc_torchrl.experiments.jobs import Job, job_result, load_result, run_dir, weights_file
 from atc_torchrl.experiments.pool import Outcome, execute
 from atc_torchrl.experiments.report import write_json
+from atc_torchrl.experiments.ship import WEIGHTS
 
 log = logging.getLogger("atc_torchrl")
 
@@ -31,7 +32,7 @@ CONVENTIONS = {"project": (), "paper": ("env.los_mode=instant_relevant", "env.se
 @dataclass(frozen=True)
 class Eval:
     label: str  # its folder under <out>/evals/
-    argv: tuple  # the arguments of python -m atc_torchrl.evaluate
+    argv: tuple  # the arguments of python -m atc_torchrl evaluate
     source: str | None = None  # the job whose checkpoint it plays (done first)
 
     @property
@@ -39,7 +40,7 @@ class Eval:
         return f"eval {self.label}"
 
     def command(self) -> str:
-        return "python -m atc_torchrl.evaluate " + " ".join(self.argv)
+        return "python -m atc_torchrl evaluate " + " ".join(self.argv)
 
 
 def bluesky_installed() -> bool:
@@ -57,7 +58,7 @@ def eval_dir(out: Path, label: str) -> Path:
 
 
 def weights_path(out: Path, job: Job, weights: str = "last") -> Path:
-    return run_dir(out, job.name) / "checkpoints" / f"{weights}.pt"
+    return weights_file(out, job.name, weights)
 
 
 def best_differs(out: Path, job: Job) -> bool:
@@ -86,21 +87,22 @@ def scripted_eval(opts: Options, policy: str, case: str, setting: str = "project
 
 
 def scripted_policies(bluesky: bool) -> list[str]:
-    """The evaluation CLI's scripted policies, read now (others may be added there); mvp needs BlueSky."""
-    from atc_torchrl.evaluation import cli
+    """The scripted policies of models/registry.py; those that need BlueSky (mvp) only when `bluesky`."""
+    from atc_torchrl.models.registry import SCRIPTED
 
-    return [p for p in cli.SCRIPTED if bluesky or p != "mvp"]
+    return [name for name, p in SCRIPTED.items() if bluesky or p.simulator != "bluesky"]
 
 
-# A checkpoint of the output folder, from its runs/ folder on (the greedy .*/ takes the last runs/ in the path)
-_RUN_CHECKPOINT = re.compile(r"^checkpoint=(?:.*/)?(runs/[^/]+/checkpoints/[^/]+\.pt)$")
+# A job's weights in the output folder, from its runs/ folder on (the greedy .*/ takes the last runs/ in the path)
+_RUN_CHECKPOINT = re.compile(r"^checkpoint=(?:.*/)?runs/([^/]+)/(?:checkpoints|weights)/([^/]+\.pt)$")
 
 
 def _portable(argv) -> list[str]:
-    """argv with a run's checkpoint named from the output folder (<out>/runs/...): the folder may be another
-    clone's or moved, or given as a relative path (the default experiments/), and its evaluations stay current.
-    Older args.json files hold absolute paths: they are read through this as well."""
-    return [_RUN_CHECKPOINT.sub(r"checkpoint=<out>/\1", a) for a in argv]
+    """argv with a job's weights named from the output folder (<out>/runs/<job>/weights/...): the folder may
+    be another clone's or moved, or given as a relative path (the default experiments/), and its evaluations
+    stay current. Older args.json files hold absolute paths and checkpoints/ (the full training state, of
+    which weights/ holds the same weights): they are read through this as well."""
+    return [_RUN_CHECKPOINT.sub(rf"checkpoint=<out>/runs/\1/{WEIGHTS}/\2", a) for a in argv]
 
 
 def _stamp(out: Path, ev: Eval) -> dict:
@@ -142,7 +144,7 @@ class _Captured(io.StringIO):
 def _evaluate(ev: Eval, out: str) -> Outcome:
     """Run the evaluation CLI on ev.argv (its table and result line captured, its progress lines shown),
     record args.json."""
-    from atc_torchrl.evaluation.cli import main
+    from atc_torchrl.commands.evaluate import main
 
     d = eval_dir(Path(out), ev.label)
     stderr = sys.stderr

@@ -1,7 +1,9 @@
 """Training jobs: (variant, case, seed, overrides) in a stable folder <out>/runs/<variant>_<case>_s<seed>[_tag]/.
 
 A job whose result.json exists is done (skipped); one whose checkpoints/last.pt exists is resumed (resume=,
-which continues counters, optimiser, RNG streams and episodes); otherwise it starts. Each runs through the
+which continues counters, optimiser, RNG streams and episodes); otherwise it starts. A done job keeps its
+weights-only weights/last.pt (and best.pt where it differs), the files the repository tracks: checkpoints/,
+its training state, stays out of the history (docs/experiments.md). Each runs through the
 project's own config composition (conf/ with Hydra's compose API, to_train_config) and
 atc_torchrl.training.trainer.train, in this process (jobs=1) or in spawned worker processes, each with the
 usable cores / jobs torch threads (one each for two jobs on two cores). A job that fails is one line; the others go on.
@@ -20,6 +22,7 @@ import atc_torchrl
 from atc_torchrl.experiments.budgets import Options
 from atc_torchrl.experiments.pool import Outcome, execute
 from atc_torchrl.experiments.report import write_json
+from atc_torchrl.experiments.ship import WEIGHTS, keep_weights
 from atc_torchrl.training.trainer import Hook
 
 log = logging.getLogger("atc_torchrl")
@@ -56,6 +59,11 @@ def run_dir(out: Path, name: str) -> Path:
     return Path(out) / "runs" / name
 
 
+def weights_file(out: Path, name: str, weights: str = "last") -> Path:
+    """A done job's weights-only file (what its evaluations play and init_from= starts from)."""
+    return run_dir(out, name) / WEIGHTS / f"{weights}.pt"
+
+
 def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "", init_from: "Job | None" = None,
                  extra: tuple[str, ...] = ()) -> Job:
     """The job of a variant on a case, trained as the paper trained it (baselines: psi = opts.psi_baselines);
@@ -71,7 +79,7 @@ def training_job(opts: Options, variant: str, case: str, seed: int, tag: str = "
             tag = "_".join(filter(None, [tag, f"psi{psi:g}"]))
     overrides += extra
     if init_from is not None:
-        overrides.append(f"init_from={run_dir(opts.out, init_from.name) / 'checkpoints' / 'last.pt'}")
+        overrides.append(f"init_from={weights_file(opts.out, init_from.name)}")
     return Job(variant, case, seed, tuple(overrides), tag, init_from.name if init_from else None)
 
 
@@ -145,7 +153,7 @@ def _train(job: Job, out: str, threads: int = 1) -> Outcome:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from atc_torchrl.cli import compose_error
+    from atc_torchrl.commands.app import compose_error
     from atc_torchrl.config import to_train_config
     from atc_torchrl.errors import ConfigError
     from atc_torchrl.training.trainer import train
@@ -155,6 +163,10 @@ def _train(job: Job, out: str, threads: int = 1) -> Outcome:
     overrides = [f"threads={threads}" if o.startswith("threads=") else o for o in job.overrides]
     if last.is_file():  # resume continues the job's own weights: its init_from= applied when it started
         overrides = [o for o in overrides if not o.startswith("init_from=")] + [f"resume={last}"]
+    elif (done := load_result(d / "result.json")) is not None:  # a raised budget on a done job
+        return Outcome(job.name, False, f"error: {d} is done at {done['episodes']:,} episodes and its training "
+                       "state (checkpoints/last.pt) is not kept: put it back to extend the job (docs/experiments.md), "
+                       "or delete the folder to train it anew")
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
@@ -171,6 +183,7 @@ def _train(job: Job, out: str, threads: int = 1) -> Outcome:
     except ConfigError as exc:
         return Outcome(job.name, False, f"error: {exc}")
     result = write_json(d / "result.json", {"job": job.identity(), **result})
+    keep_weights(d)
     return Outcome(job.name, True, summary_line(result))
 
 
@@ -206,11 +219,13 @@ def grid(opts: Options, variants=None, cases=None) -> list[Job]:
 
 
 def training_scores(out: Path, job: Job) -> list[int]:
-    """The job's training episode scores in the paper's order (its last.pt tracker); [] before any."""
+    """The job's training episode scores in the paper's order (the tracker of its last.pt, or of its
+    weights/last.pt once the training state is gone); [] before any."""
     from atc_torchrl.checkpoint import load_checkpoint
     from atc_torchrl.errors import ConfigError
 
     path = run_dir(out, job.name) / "checkpoints" / "last.pt"
+    path = path if path.is_file() else weights_file(out, job.name)
     try:
         return load_checkpoint(path)["tracker"]["stats"]["score"].tolist()
     except (ConfigError, KeyError):

@@ -101,7 +101,7 @@ def report(opts: Options):
         f"{b.aircraft}) over {b.eval_episodes} fresh episodes (the evaluation seed stream, which training never "
         "plays); greedy = argmax of the policy's logits, sampled = actions drawn from them, on the same episodes. "
         "Scripted policies have one mode, shown in the greedy column.",
-        "Rows: each job's final weights (checkpoints/last.pt); a \"(best.pt)\" row where the run's recommended "
+        "Rows: each job's final weights (weights/last.pt); a \"(best.pt)\" row where the run's recommended "
         "checkpoint holds other weights.",
         f"psi: the speed-change penalty trained with. The baselines are trained as the paper trained them, with "
         f"psi = {opts.psi_baselines:g} (the paper: none; `--psi-baselines` changes it); D2MAV-A with "

@@ -6,15 +6,15 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from atc_torchrl.experiments import actions, convergence, performance, referee, scaling, transfer
+from atc_torchrl.experiments import registry
 from atc_torchrl.experiments.budgets import Options
 from atc_torchrl.experiments.evals import eval_result, run_evals
 from atc_torchrl.experiments.jobs import job_state, run_jobs, status_text
 
 log = logging.getLogger("atc_torchrl")
 
-# `all` runs them in this order: every job is trained once, before any evaluation
-EXPERIMENTS = {m.NAME: m for m in (performance, convergence, scaling, actions, transfer, referee)}
+# name -> module, in the registry's order (`all` runs them in it: every job is trained once, before any evaluation)
+EXPERIMENTS = {name: registry.load(name) for name in registry.EXPERIMENTS}
 
 
 def run(names: list[str], opts: Options) -> int:

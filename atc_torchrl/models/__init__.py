@@ -1,11 +1,13 @@
-"""Policy networks: D2MAV-A (attention), the paper's baselines, and the torchrl actor/critic around them."""
+"""Policy networks: D2MAV-A (attention), the paper's baselines, the scripted policies, the registry of every
+policy by name (registry.py), and the torchrl actor/critic around a network."""
 
 from .attention import D2MAVANet
-from .baselines import D2MANet, D2MAVNet, RandomPolicy, relevance_key, sort_intruders
-from .policy import NETS, SharedValueCritic, make_actor_critic, make_net
+from .baselines import ConstantPolicy, D2MANet, D2MAVNet, RandomPolicy, relevance_key, sort_intruders
+from .policy import SharedValueCritic, make_actor_critic, make_net
+from .registry import NETWORKS, SCRIPTED
 from .rules import RulesPolicy
 
 __all__ = [
-    "D2MAVANet", "D2MAVNet", "D2MANet", "RandomPolicy", "RulesPolicy", "relevance_key", "sort_intruders",
-    "NETS", "SharedValueCritic", "make_actor_critic", "make_net",
+    "D2MAVANet", "D2MAVNet", "D2MANet", "ConstantPolicy", "RandomPolicy", "RulesPolicy", "relevance_key", "sort_intruders",
+    "NETWORKS", "SCRIPTED", "SharedValueCritic", "make_actor_critic", "make_net",
 ]

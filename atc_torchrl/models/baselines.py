@@ -84,8 +84,7 @@ class D2MAVNet(IntruderPolicyNet):
         h = self.int_encoder(_gather(intruders, order))  # real intruders first, padding at the end
         lengths = mask.sum(-1)
         # Packing pays where most of the width is padding (collection: one block of mixed counts); over every
-        # column is faster for the update's groups of similar count (CPU, fwd + bwd: 275 vs 376 ms over a
-        # 4,000-row minibatch in groups of width 1-16) and on a GPU it reads nothing on the host.
+        # column is faster for the update's groups of similar count, and on a GPU it reads nothing on the host.
         packed = not h.is_cuda and bool(2 * lengths.sum() < lengths.numel() * h.shape[1])
         return lstm_final_state(self.lstm, h, lengths, packed=packed)
 
@@ -131,3 +130,16 @@ class RandomPolicy(TensorDictModuleBase):
         action = torch.randint(self.n_actions, mask.shape, generator=self.generator)
         tensordict.set(self.out_keys[0], action.to(mask.device))
         return tensordict
+
+
+class ConstantPolicy(TensorDictModuleBase):
+    """Every aircraft always gives the same advisory; action 1 (hold) is the always-hold floor."""
+
+    def __init__(self, action: int = 1):
+        super().__init__()
+        self.action = action
+        self.in_keys, self.out_keys = [("agents", "mask")], [("agents", "action")]
+
+    def forward(self, td):
+        td.set(("agents", "action"), torch.full_like(td.get(("agents", "mask")), self.action, dtype=torch.long))
+        return td

@@ -2,14 +2,14 @@
 
 `Advisor(net)(observation, intruders, intruder_mask, mask)` -> actions [..., M], the argmax of the logits on
 every active slot and 0 on empty ones: the actions of `LogitsPolicy(net, greedy=True)` (tests/test_inference.py
-checks torch.equal on real observations). What it does differently, measured on 100 aircraft x 20 intruders,
-one thread (scripts/benchmark_latency.py):
+checks torch.equal on real observations). What it does differently (its speed:
+scripts/benchmark_latency.py):
 
 - one static-shape graph per (rows, intruder columns) bucket: the active rows rounded up to an eighth of
   their power of two, the real intruder width up to a power of two (at most K). Each is compiled with
   inductor's weight freezing: the weights become constants prepacked for MKL, the biases and LeakyReLUs fuse
-  into small C++ kernels, the attention's masking, softmax and two mat-vecs into one. (Graphs with a dynamic
-  row count ran ~20 % slower in fp32: inductor then calls oneDNN's generic linear instead of MKL's packed one.)
+  into small C++ kernels, the attention's masking, softmax and two mat-vecs into one. (A dynamic row count
+  would make inductor call oneDNN's generic linear instead of MKL's packed one: slower.)
 - the active-slot gather and the argmax run inside that graph; when the row bucket would reach the slot
   count (a full sector) the graph runs every slot and zeroes the empty ones' actions instead, with no
   gather or scatter. One host sync a call (active count and width), no TensorDict, no values.
@@ -18,8 +18,8 @@ Padding columns carry exactly zero attention weight, so a wider bucket changes t
 reduction order (~1e-7), not the argmax of real observations; padding rows compute slot 0 and are dropped.
 Each graph copies the weights when it compiles (first call of its bucket): build a new Advisor after
 changing the network's weights. Made for a live sector (few shapes, many calls); evaluation's LogitsPolicy
-does not use it: at 50 envs x 30 aircraft the active count swept 50 buckets, whose compiles took 462 s
-against 18-64 s for the whole 50-episode evaluation with LogitsPolicy (same actions).
+does not use it: there the active count sweeps many buckets, and their compiles would take far longer than
+the evaluation itself (same actions).
 
 bf16=True runs the network under bf16 autocast (the output layer stays fp32): faster only where the CPU has
 AMX / AVX512-BF16, and its actions are not exactly fp32's (benchmark_latency.py --bf16 reports the agreement).

@@ -29,8 +29,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch.distributions import Categorical
 from torchrl.modules import ProbabilisticActor
 
-from .attention import D2MAVANet
-from .baselines import D2MANet, D2MAVNet
+from .registry import network
 
 OBS_KEY = ("agents", "observation")
 INTRUDERS_KEY = ("agents", "intruders")
@@ -41,23 +40,14 @@ VALUE_KEY = ("agents", "state_value")
 ACTION_KEY = ("agents", "action")
 LOG_PROB_KEY = ("agents", "action_log_prob")
 
-NETS = {
-    "d2mav_a": (D2MAVANet, {}),
-    "d2mav": (D2MAVNet, {"sort": "distance"}),
-    "d2mav_time": (D2MAVNet, {"sort": "time"}),
-    "d2ma": (D2MANet, {"sort": "distance"}),
-    "d2ma_time": (D2MANet, {"sort": "time"}),
-}
-
 
 def make_net(name="d2mav_a", **net_kwargs):
+    """The network registered as `name` (models/registry.py), with its variant's arguments under `net_kwargs`."""
     from atc_torchrl.errors import ConfigError
 
-    if name not in NETS:
-        raise ConfigError(f"model.name = {name!r}: unknown; choose one of {sorted(NETS)}")
-    cls, defaults = NETS[name]
+    entry = network(name)
     try:
-        return cls(**{**defaults, **net_kwargs})
+        return entry.cls(**{**entry.kwargs, **net_kwargs})
     except TypeError as exc:
         raise ConfigError(f"model {name}: {exc}") from None
 
@@ -71,8 +61,7 @@ def trim_intruders(intruders, intruder_mask):
 
 # Rows at or above which the intruders are grouped by count (ActiveSlotsNet). The intruder encoder and the
 # attention are memory-bound ([rows, K, 128] tensors), so their cost follows the padded width K, not the
-# FLOPs; on a 4096-row minibatch (Poisson counts, mean 5.3) grouping by powers of two ran forward + backward
-# 1.6x faster in fp32 and 1.6x in bf16 (Xeon, 1 thread); on ~300 rows (one collection step) the extra calls
+# FLOPs: grouping pays on an update's minibatch; on one collection step's few hundred rows the extra calls
 # cost more than they save, so collection runs the rows as one block.
 GROUP_MIN_ROWS = 2048
 

@@ -32,16 +32,8 @@ class RulesPolicy(TensorDictModuleBase):
       2 * trail_nm -> accelerate, away from it;
     decelerate wins over accelerate; everything else, and every empty slot, holds.
 
-    Tuned on the fast simulator, 30 aircraft, 50 episodes a cell on cases A and C (one thread,
-    `play(make_env(case, num_envs=50, seed=0), RulesPolicy(...), 50)`; always-hold scores 22.16 and 19.36
-    on them), 23 cells: trail_nm 5/10 x gap_nm 4/6/8 x horizon_nm 30/60, trail_nm 5/8/10 x gap_nm 6/8 x
-    horizon_nm 60/90, and (5, 6, 120), (5, 5, 90), (3, 6, 90). Every cell with gap_nm >= 6, horizon_nm >= 60
-    and trail_nm >= 5 scores 29.92-30.00 on both; gap_nm 4-5 loses 0.4-5 aircraft an episode on C, horizon_nm
-    30 or trail_nm 3 lose 0.04-1.3. Of the cells at 30.00 on both, the defaults make the fewest speed
-    changes: 15.2 (A) and 25.7 (C) an episode (trail 10 / gap 8 / horizon 60: 60 and 106). On the 200
-    episodes of the baseline stream (seed 12345, `python scripts/baseline_scores.py --episodes 200
-    --policies rules`) they score A 30.00, B 30.00, C 29.99 +- 0.14, D 29.99 +- 0.14 (0.01 LOS aircraft an
-    episode on C and D) against always-hold's A 21.74, B 20.97, C 19.83.
+    The defaults are the tuned cell that resolves every conflict of cases A and C with the fewest speed
+    changes (the tuning grid and the scores: RESULTS.md).
     """
 
     def __init__(self, trail_nm: float = 5.0, gap_nm: float = 6.0, horizon_nm: float = 90.0,

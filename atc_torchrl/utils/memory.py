@@ -1,12 +1,10 @@
 """The process's heap: keep freed blocks for reuse instead of handing them back to the kernel.
 
 A compiled step allocates its outputs afresh every call (tens of MB at E = 1024). glibc returns such blocks
-to the kernel (mmap above its threshold, heap trimming below), so every step page-faults them in again
-(when this was added: ~6,500 faults and ~13 ms of system time per observation at E = 1024; with today's
-steps 732 faults and 1.5 ms per step, `python scripts/heap_faults.py`). Raising the thresholds keeps them
-in the heap (18 faults, 0.05 ms); the cost is that freed memory stays
-with the process, and a process that also trains fragments its heap for good (envs/atc_env.py applies it
-to large batches only, RETAIN_MIN_ENVS).
+to the kernel (mmap above its threshold, heap trimming below), so every step page-faults them in again.
+Raising the thresholds keeps them in the heap (measured by `python scripts/heap_faults.py`; figures in
+docs/benchmarks.md); the cost is that freed memory stays with the process, and a process that also
+trains fragments its heap for good (envs/atc_env.py applies it to large batches only, RETAIN_MIN_ENVS).
 """
 
 from __future__ import annotations

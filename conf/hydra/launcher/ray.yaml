@@ -13,7 +13,7 @@ ray:
     address: null            # null: start a local Ray (or join RAY_ADDRESS); auto / ray://host:10001: a cluster
     include_dashboard: false
   remote:  # ray.remote(**remote) options of each job's task
-    num_cpus: ${atc.cpus:${threads},${collector.workers}}  # threads + collector workers (atc_torchrl/sweeps.py)
+    num_cpus: ${atc.cpus:${threads},${collector.workers}}  # threads + collector workers (commands/sweeps.py)
     num_gpus: ${atc.gpus:${oc.select:device,cpu}}           # 1 where device=cuda..., else 0
     max_calls: 1             # a fresh worker process per job: torch's threads and memory start clean
     max_retries: 0           # a failed job is reported, not rerun from scratch (Ray has no time limit: train.minutes)

@@ -6,7 +6,7 @@
 defaults:
   - submitit_slurm
 
-# Cores per job: the learner's `threads` plus one per collector worker (collector.workers) (atc_torchrl/sweeps.py)
+# Cores per job: the learner's `threads` plus one per collector worker (collector.workers) (commands/sweeps.py)
 cpus_per_task: ${atc.cpus:${threads},${collector.workers}}
 # One GPU where the run asks for one (device=cuda...), none otherwise
 gpus_per_node: ${atc.gpus:${oc.select:device,cpu}}
