@@ -12,6 +12,7 @@ from atc_torchrl.experiments.evals import (
 )
 from atc_torchrl.experiments.jobs import Job, grid, labelled
 from atc_torchrl.experiments.report import DASH, md_table, paper, score, write_outputs
+from atc_torchrl.models.registry import SCRIPTED
 
 log = logging.getLogger("atc_torchrl")
 
@@ -31,15 +32,20 @@ def jobs(opts: Options) -> list[Job]:
     return grid(opts)
 
 
-def _mvp_extra(opts: Options) -> tuple:
+def _needs_bluesky(policy: str) -> bool:
+    return SCRIPTED[policy].simulator == "bluesky"
+
+
+def _bluesky_extra(opts: Options) -> tuple:
     return ("simulator=bluesky", *BLUESKY_WORKERS, *opts.budget.referee)
 
 
 def _scripted(opts: Options) -> list[str]:
     names = scripted_policies(bluesky=opts.mvp)
-    if "mvp" in names and not bluesky_installed():
-        log.info("performance: mvp skipped: BlueSky is not installed (pip install -e \".[bluesky]\")")
-        names.remove("mvp")
+    if not bluesky_installed():
+        for name in [n for n in names if _needs_bluesky(n)]:
+            log.info(f"performance: {name} skipped: BlueSky is not installed (pip install -e \".[bluesky]\")")
+            names.remove(name)
     return names
 
 
@@ -55,7 +61,7 @@ def rows_of(opts: Options):
                 out.append((case, label, job, weights, job.variant,
                             {s: checkpoint_eval(opts, job, weights, s) for s in CONVENTIONS}))
         for policy in _scripted(opts):
-            extra = _mvp_extra(opts) if policy == "mvp" else ()
+            extra = _bluesky_extra(opts) if _needs_bluesky(policy) else ()
             out.append((case, policy, None, None, policy,
                         {s: scripted_eval(opts, policy, case, s, extra) for s in CONVENTIONS}))
     return out

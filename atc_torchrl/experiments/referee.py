@@ -1,6 +1,6 @@
 """BlueSky as referee: each case's final D2MAV-A flown in BlueSky (its own LNAV and performance model):
 score and BlueSky's own conflict-detection LOS count beside the fast backend's on the same episodes. With
-the evaluation CLI's `mvp` policy (BlueSky's MVP, speed only) it is flown there too."""
+the scripted `mvp` policy (BlueSky's MVP, speed only; models/registry.py) it is flown there too."""
 
 from __future__ import annotations
 
