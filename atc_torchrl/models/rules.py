@@ -33,7 +33,7 @@ class RulesPolicy(TensorDictModuleBase):
     decelerate wins over accelerate; everything else, and every empty slot, holds.
 
     The defaults are the tuned cell that resolves every conflict of cases A and C with the fewest speed
-    changes (the tuning grid and the scores: RESULTS.md).
+    changes (the tuning grid and the scores: docs/tuning.md).
     """
 
     def __init__(self, trail_nm: float = 5.0, gap_nm: float = 6.0, horizon_nm: float = 90.0,
