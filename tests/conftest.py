@@ -1,12 +1,67 @@
-"""Shared test settings: one thread (the machine has two shared cores; small tensors gain nothing from more)."""
+"""Shared test settings and session fixtures: one thread (the machine has two shared cores; small tensors gain
+nothing from more), and the one tiny trained checkpoint that the evaluation, replay and fault tests share."""
 
 import logging
+import os
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
+from filelock import FileLock
 
 torch.set_num_threads(1)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # check_env_specs logs a success line at INFO
+
+ROOT = Path(__file__).resolve().parents[1]
+# The shared checkpoint's run: a 1-iteration run of a tiny network (case A, 4 aircraft, short arrivals, 4 episode
+# streams of 16 steps, seed 3), no final evaluation, no selection, no compile. To resume from it, compose a
+# config with the same model and env settings (tests/test_training.py's TINY plus env.aircraft=4).
+TINY_CHECKPOINT = [
+    "model.enc_dim=16", "model.hidden_dim=32", "env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60",
+    "env.compile=false", "collector.parallel_episodes=4", "collector.steps=16", "train.iterations=1",
+    "train.episodes=null", "train.eval_episodes=0", "checkpoint.select_episodes=0", "logger.wandb.enabled=false",
+    "threads=1", "seed=3",
+]
+
+
+def compose_config(overrides) -> dict:
+    """conf/config.yaml with these Hydra overrides, resolved to a plain dict (what train() takes)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return OmegaConf.to_container(compose("config", overrides=list(overrides)), resolve=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """checkpoints/last.pt of the TINY_CHECKPOINT run, trained in-process once per test run: the first xdist
+    worker to ask builds it under a file lock in the run's shared temporary folder, the others load the same
+    file. Shared: read it, never write into its folder (copy it first: tiny_run)."""
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # parent: shared by the run's workers
+    run_dir = shared / "tiny_checkpoint_run"
+    last = run_dir / "checkpoints" / "last.pt"
+    with FileLock(str(shared / "tiny_checkpoint.lock")):
+        if not (run_dir / "done").is_file():
+            from atc_torchrl.training.trainer import train
+
+            shutil.rmtree(run_dir, ignore_errors=True)  # a build interrupted in an earlier session of this worker
+            train(compose_config(TINY_CHECKPOINT), run_dir)
+            torch.set_num_threads(1)
+            assert last.is_file(), f"the tiny run wrote no {last}"
+            (run_dir / "done").write_text("")
+    return last
+
+
+@pytest.fixture
+def tiny_run(tiny_checkpoint, tmp_path) -> Path:
+    """A private copy of the tiny checkpoint's run folder (config, logs, checkpoints) under this test's
+    tmp_path: -> its checkpoints/last.pt, for tests that write next to the checkpoint or change it."""
+    run_dir = tmp_path / "tiny_run"
+    shutil.copytree(tiny_checkpoint.parent.parent, run_dir, ignore=shutil.ignore_patterns("done"))
+    return run_dir / "checkpoints" / "last.pt"
 
 
 @pytest.fixture

@@ -77,7 +77,10 @@ def test_coverage_records_the_attention_a_shipped_policy_plays_with():
     assert 0 < r["mass_distance_all"] <= 1 + 1e-6 and r["intruders_mean"] > 0
 
 
-def test_sector_curves_draws_a_case_d_run(tmp_path):
+def test_sector_curves_draws_a_case_d_run(tmp_path, monkeypatch, capsys):
+    """In this process (the script's main reads sys.argv): a PNG of the run's curves; a folder without a run's
+    CSV scalars stops with a message naming what is missing."""
+    curves = _script("sector_curves")
     scalars = tmp_path / "run" / "csv" / "run" / "scalars"
     scalars.mkdir(parents=True)
     for name, values in {"episodes": [10, 20, 30], "score_rolling": [28, 29, 30],
@@ -85,9 +88,9 @@ def test_sector_curves_draws_a_case_d_run(tmp_path):
                          "score_rolling_C": [30, 30, 30]}.items():
         (scalars / f"{name}.csv").write_text("".join(f"{i},{v}\n" for i, v in enumerate(values)))
     png = tmp_path / "sectors.png"
-    subprocess.run([sys.executable, str(ROOT / "scripts" / "sector_curves.py"), str(tmp_path / "run"),
-                    "--out", str(png)], check=True, capture_output=True)
-    assert png.stat().st_size > 1000
-    missing = subprocess.run([sys.executable, str(ROOT / "scripts" / "sector_curves.py"), str(tmp_path),
-                              "--out", str(png)], capture_output=True, text=True)
-    assert missing.returncode != 0 and "no csv/*/scalars/episodes.csv" in missing.stderr
+    monkeypatch.setattr(sys, "argv", ["sector_curves.py", str(tmp_path / "run"), "--out", str(png)])
+    curves.main()
+    assert png.stat().st_size > 1000 and capsys.readouterr().out.strip() == str(png)
+    monkeypatch.setattr(sys, "argv", ["sector_curves.py", str(tmp_path), "--out", str(png)])
+    with pytest.raises(SystemExit, match=r"no csv/\*/scalars/episodes.csv"):
+        curves.main()

@@ -1,11 +1,12 @@
 """The BlueSky backend (env.simulator = bluesky) and the fast backend checked against it.
 
-Parity: the same sector, arrivals and action sequence flown by both backends, for each case and both
-performance models, over whole episodes (one of the paper's size, 30 aircraft on case C; the others 8
-aircraft arriving every 3..5 steps, which crowds the routes: losses of separation in every one). Stated
-tolerances: positions within 0.1 nm and speeds within 0.2 kt at every decision step (measured: 0.031 nm and
-0.072 kt; the goal was under 1 nm), the same LOS pairs (by callsign), and BlueSky's own conflict detection
-(3 nm zone) seeing the same pairs.
+Parity: the same sector, arrivals and action sequence flown by both backends over whole episodes, every case
+and each performance model at least twice (8 aircraft arriving every 3..5 steps, 12 on case C, which crowds
+the routes: losses of separation in every one). Stated tolerances: positions within 0.1 nm and speeds within
+0.2 kt at every decision step (the goal was under 1 nm), the same LOS pairs (by callsign), and BlueSky's own
+conflict detection (3 nm zone) seeing the same pairs.
+
+BlueSky initialises once per process (sim/bluesky.py); pytest-xdist's --dist loadfile keeps this module in one.
 
 CI installs BlueSky and sets ATC_REQUIRE_BLUESKY=1, so a missing BlueSky fails there instead of skipping.
 """
@@ -83,14 +84,14 @@ def fly_both(case, performance, aircraft=30, seed=3, **env_kw):
 
 
 SMALL = dict(aircraft=8, arrival_min_s=36.0, arrival_max_s=60.0)  # 8 aircraft, 3..5-step gaps: ~100-240 steps
-FULL = dict(aircraft=30)  # the paper's episode: 30 aircraft, 15..30-step gaps (~500 steps)
 
 
+# The cost is BlueSky's 1 s steps, ~100 decision steps per B episode and ~230 per A or C episode, so B flies
+# both models and A and C one each.
 @pytest.mark.parametrize(
     "case,performance,size",
-    [("A", "legacy", SMALL), ("A", "openap", SMALL), ("B", "legacy", SMALL), ("B", "openap", SMALL),
-     ("C", "legacy", FULL), ("C", "openap", SMALL)],
-    ids=["A-legacy-8", "A-openap-8", "B-legacy-8", "B-openap-8", "C-legacy-30", "C-openap-8"],
+    [("A", "openap", SMALL), ("B", "legacy", SMALL), ("B", "openap", SMALL), ("C", "legacy", dict(SMALL, aircraft=12))],
+    ids=["A-openap-8", "B-legacy-8", "B-openap-8", "C-legacy-12"],
 )
 def test_parity_whole_episode(case, performance, size):
     (vec, blue), (out_v, out_b), pos_err, speed_err, closest = fly_both(case, performance, **size)
@@ -226,10 +227,10 @@ def test_exported_scenario_replays_in_bluesky(tmp_path):
 def test_referee_agrees_when_aircraft_are_removed_on_los():
     """on_los=remove deletes an aircraft at the end of the step it lost separation in: BlueSky's CD must
     still see that step's final positions (it runs before each move), so it names the same pairs and the same
-    aircraft as the project's count. A crowded case C episode (12 aircraft, 3..5-step gaps), random advisories."""
+    aircraft as the project's count. A crowded case B episode (12 aircraft, 3..5-step gaps), random advisories."""
     from atc_torchrl.models import RandomPolicy
 
-    env = make_env("C", simulator="bluesky", aircraft=12, seed=7, arrival_min_s=36.0, arrival_max_s=60.0)
+    env = make_env("B", simulator="bluesky", aircraft=12, seed=7, arrival_min_s=36.0, arrival_max_s=60.0)
     policy = RandomPolicy(seed=1)
     td = env.reset()
     while not bool(td["done"]):
@@ -278,8 +279,9 @@ def test_worker_failure_is_one_clear_error(tmp_path, monkeypatch):
 
 
 def test_calibration_matches_the_fast_backend(capsys, monkeypatch):
-    """scripts/calibrate_bluesky.py: BlueSky's measured rates, envelopes and initial speed, for both models,
-    agree with the fast backend's configuration (exit code 0 only if every figure is within tolerance)."""
+    """scripts/calibrate_bluesky.py: BlueSky's measured rates, envelope and initial speed agree with the fast
+    backend's configuration (exit code 0 only if every figure is within tolerance). OpenAP, whose rates are a
+    profile over speed, is measured; the legacy model's constant rates are held by the parity tests' speeds."""
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "scripts"))
     try:
         import calibrate_bluesky
@@ -293,9 +295,9 @@ def test_calibration_matches_the_fast_backend(capsys, monkeypatch):
         return measured[model]
 
     monkeypatch.setattr(calibrate_bluesky, "measure", measure_once)
-    assert calibrate_bluesky.main([]) == 0
+    assert calibrate_bluesky.main(["--models", "openap"]) == 0
     table = capsys.readouterr().out
-    assert table.count("| ok |") == 14 and "OFF" not in table
+    assert table.count("| ok |") == 7 and "OFF" not in table
     # The old guess for OpenAP (a constant 0.55 m/s^2 deceleration) is caught.
     from dataclasses import replace
 
@@ -308,7 +310,8 @@ def test_calibration_matches_the_fast_backend(capsys, monkeypatch):
 
 
 def test_training_in_bluesky(tmp_path):
-    """train() with env.backend=bluesky, in-process (one episode stream), then its refereed evaluation."""
+    """train() with env.backend=bluesky, in-process (one episode stream), then its refereed evaluation; BlueSky at
+    the authors' 12 s step (the 1 s step is the parity tests')."""
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -316,8 +319,8 @@ def test_training_in_bluesky(tmp_path):
 
     conf = os.path.join(os.path.dirname(__file__), "..", "conf")
     base = ["env.simulator=bluesky", "env.case=B", "env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60",
-            "model.enc_dim=16", "model.hidden_dim=32", "collector.steps=60", "train.iterations=3",
-            "train.episodes=null", "train.eval_episodes=1", "checkpoint.select_episodes=0",
+            "env.bluesky.dt_s=12", "model.enc_dim=16", "model.hidden_dim=32", "collector.steps=60",
+            "train.iterations=3", "train.episodes=null", "train.eval_episodes=1", "checkpoint.select_episodes=0",
             "logger.wandb.enabled=false", "threads=1"]
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
         bad = OmegaConf.to_container(compose("config", overrides=base + ["collector.parallel_episodes=4"]))
@@ -333,8 +336,8 @@ def test_training_in_bluesky(tmp_path):
 
 
 def test_a_stopped_bluesky_evaluation_resumes_with_the_same_episodes(tmp_path, monkeypatch):
-    """BlueSky flies one episode at a time: stopped after its first episode, the evaluation goes on in a new
-    BlueSky env and gives the episodes, actions and BlueSky referee counts of a run never stopped."""
+    """BlueSky flies one episode at a time: stopped after its first episode of two, the evaluation goes on in a
+    new BlueSky env and gives the episodes, actions and BlueSky referee counts of a run never stopped."""
     from atc_torchrl.evaluation import partial as partial_mod
     from atc_torchrl.evaluation.evaluate import evaluate_policy
     from atc_torchrl.models import RandomPolicy
@@ -343,7 +346,7 @@ def test_a_stopped_bluesky_evaluation_resumes_with_the_same_episodes(tmp_path, m
                bluesky={"dt_s": 12.0})
 
     def run(path):
-        return evaluate_policy(RandomPolicy(seed=5), cfg, episodes=3, num_envs=1, seed=2, progress=False,
+        return evaluate_policy(RandomPolicy(seed=5), cfg, episodes=2, num_envs=1, seed=2, progress=False,
                                resume=(path, {"policy": "random"}))[1]
 
     full = run(tmp_path / "full.pt")

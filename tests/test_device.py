@@ -204,7 +204,7 @@ def test_cuda_env_matches_the_cpu_one():
 @CUDA
 def test_cuda_training_end_to_end_and_its_checkpoint_on_the_cpu(tmp_path):
     from atc_torchrl.checkpoint import load_checkpoint
-    from atc_torchrl.evaluation.cli import main as evaluate_main
+    from atc_torchrl.commands.evaluate import main as evaluate_main
     from atc_torchrl.training.trainer import train
     from tests.test_training import CROSS as CROSS_OVERRIDES, config
 

@@ -5,18 +5,18 @@ trained actor, and one clear error (exit code 2) for a bad checkpoint or argumen
 import csv
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from atc_torchrl import make_env
 from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
-from atc_torchrl.evaluation.cli import main
+from atc_torchrl.commands.evaluate import main
 from atc_torchrl.evaluation.rollout import LogitsPolicy
 from atc_torchrl.utils.seeding import derive_seed
 
@@ -34,22 +34,11 @@ def _run(argv, capsys) -> tuple[int, dict | None, str]:
     return rc, (json.loads(lines[-1]) if rc == 0 else None), cap.err
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A 1-iteration run of a tiny network (4 aircraft, 4 episode streams, 16 steps)."""
-    from atc_torchrl.training.trainer import train
-
-    overrides = ["model.enc_dim=16", "model.hidden_dim=32", "env.aircraft=4", "env.arrival_min_s=36",
-                 "env.arrival_max_s=60", "env.compile=false", "collector.parallel_episodes=4", "collector.steps=16",
-                 "train.iterations=1", "train.episodes=null", "train.eval_episodes=0", "checkpoint.select_episodes=0",
-                 "logger.wandb.enabled=false",
-                 "threads=1", "seed=3"]
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = OmegaConf.to_container(compose("config", overrides=overrides), resolve=True)
-    run_dir = tmp_path_factory.mktemp("run")
-    result = train(cfg, run_dir)
-    torch.set_num_threads(1)
-    return Path(result["checkpoint"])
+@pytest.fixture
+def checkpoint(tiny_checkpoint):
+    """The test run's one tiny trained checkpoint (tests/conftest.py: a 1-iteration run of a tiny network, case A,
+    4 aircraft), read-only: the tests that write beside it take `tiny_run`, a private copy."""
+    return tiny_checkpoint
 
 
 def check_against_episodes_csv(r: dict, out: Path) -> dict[str, list[int]]:
@@ -105,10 +94,11 @@ def test_hold_policy(tmp_path, capsys):
     check_against_episodes_csv(r, out)
 
 
-def test_checkpoint_both_modes_side_by_side_on_the_same_episodes(checkpoint, tmp_path, capsys):
+def test_checkpoint_both_modes_side_by_side_on_the_same_episodes(tiny_run, tmp_path, capsys):
     """The default plays greedy and sampled on the same fresh episodes (one eval seed): the table has a column
     for each, result.json a summary for each, episodes.csv a row per mode and episode; each mode's numbers
     are the ones it gives alone (mode=greedy / mode=sampled), and a second run gives the same numbers."""
+    checkpoint = tiny_run  # the default out= folders below are beside it
     base = [f"checkpoint={checkpoint}", "episodes=4", "num_envs=4", "seed=11", "progress=false"]
     rc, a, err = _run([*base, f"out={tmp_path / 'a'}"], capsys)
     assert rc == 0 and FIELDS <= set(a) and a["modes"] == ["greedy", "sampled"], err
@@ -153,7 +143,7 @@ def test_checkpoint_both_modes_side_by_side_on_the_same_episodes(checkpoint, tmp
     assert (Path(c["out"]) / "result.json").is_file() and (Path(d["out"]) / "result.json").is_file()
 
 
-def test_rebuilt_network_matches_trained_actor(checkpoint):
+def test_rebuilt_network_matches_trained_actor(checkpoint, tmp_path):
     """The policy loads the actor's weights from the ClipPPOLoss state and acts as torchrl's deterministic
     actor would (argmax of the logits) on every active slot."""
     from atc_torchrl.training.trainer import Trainer
@@ -161,7 +151,7 @@ def test_rebuilt_network_matches_trained_actor(checkpoint):
     payload = load_checkpoint(checkpoint)
     net, cfg = network_from_checkpoint(payload, checkpoint)
     policy = LogitsPolicy(net)
-    trainer = Trainer(cfg, checkpoint.parent.parent / "rebuilt")
+    trainer = Trainer(cfg, tmp_path / "rebuilt")
     trainer.loss.load_state_dict(payload["loss"])
     trainer.close()
     actor = trainer.actor
@@ -202,17 +192,16 @@ def test_argument_errors(capsys, tmp_path):
         assert "Traceback" not in err and "evaluating" not in err, (argv, err)  # fails before any work
 
 
-def test_corrupt_checkpoint_exit_code(tmp_path, capsys, monkeypatch):
-    """A file of random bytes: exit code 2 and one `error: checkpoint ... corrupt` line, nothing on stdout (here
-    in-process; tests/test_faults.py runs `python -m atc_torchrl.evaluate` on a bad checkpoint for real)."""
+def test_corrupt_checkpoint_exit_code(tmp_path):
+    """A file of random bytes, `python -m atc_torchrl evaluate` as a user runs it (the command's one real process
+    here): exit code 2 and one `error: checkpoint ... corrupt` line, nothing else on stderr (no import-time
+    warning or banner), nothing on stdout, nothing written."""
     bad = tmp_path / "last.pt"
     bad.write_bytes(os.urandom(2048))
-    monkeypatch.chdir(tmp_path)
-    rc = main([f"checkpoint={bad}"])
-    out, err = capsys.readouterr()
-    assert rc == 2, err
-    assert err.strip().splitlines()[-1].startswith("error: checkpoint") and "corrupt" in err
-    assert "Traceback" not in err and out == ""
+    r = subprocess.run([sys.executable, "-m", "atc_torchrl", "evaluate", f"checkpoint={bad}"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stdout) == (2, ""), r.stderr[-2000:]
+    assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith("error: checkpoint") and "corrupt" in r.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]  # nothing written
 
 
@@ -272,12 +261,14 @@ def test_without_a_bar_long_evaluations_show_progress_lines(monkeypatch, project
 
 def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(checkpoint, tmp_path, capsys,
                                                                               monkeypatch, project_log):
-    """num_envs=1 (as BlueSky plays) saves the episodes after each one: stopped in its second mode, the same
-    command goes on and gives the same episodes, actions and statistics as a run never stopped; a partial
-    file of another evaluation or an unreadable one starts over; nothing partial is left after a result."""
+    """num_envs=1 (as BlueSky plays) saves the episodes after each one: stopped after the first of two episodes
+    of its second mode, the same command goes on and gives the same episodes, actions and statistics as a run
+    never stopped; a partial file of another evaluation or an unreadable one starts over; nothing partial is
+    left after a result."""
     from atc_torchrl.evaluation import partial as partial_mod
 
-    base = [f"checkpoint={checkpoint}", "episodes=4", "num_envs=1", "seed=11", "progress=false", *SHORT]
+    # case B: the shortest routes (~100 steps an episode); base[3] is the seed
+    base = [f"checkpoint={checkpoint}", "episodes=2", "num_envs=1", "seed=11", "progress=false", *SHORT, "case=B"]
     rc, full, err = _run([*base, f"out={tmp_path / 'full'}"], capsys)
     assert rc == 0, err
     assert not list((tmp_path / "full").glob("partial_*"))
@@ -286,7 +277,7 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
 
     def stop_in_sampled(self, stats, *args):
         save(self, stats, *args)
-        if self.fingerprint["mode"] == "sampled" and len(stats["score"]) == 2:
+        if self.fingerprint["mode"] == "sampled" and len(stats["score"]) == 1:
             raise KeyboardInterrupt
 
     monkeypatch.setattr(partial_mod.PartialEvaluation, "save", stop_in_sampled)
@@ -299,8 +290,8 @@ def test_a_stopped_one_episode_at_a_time_evaluation_resumes_where_it_stopped(che
     rc, resumed, err = _run([*base, f"out={out}"], capsys)
     assert rc == 0, err
     assert [r.getMessage() for r in project_log.records if "resuming" in r.getMessage()] == [
-        f"resuming the evaluation after 4 episodes ({out / 'partial_greedy.pt'})",
-        f"resuming the evaluation after 2 episodes ({out / 'partial_sampled.pt'})"]
+        f"resuming the evaluation after 2 episodes ({out / 'partial_greedy.pt'})",
+        f"resuming the evaluation after 1 episodes ({out / 'partial_sampled.pt'})"]
     assert (out / "episodes.csv").read_text() == (tmp_path / "full" / "episodes.csv").read_text()
     for m in ("greedy", "sampled"):
         for k in ("score_mean", "score_std", "los_pairs_per_episode", "action_counts", "agent_steps",

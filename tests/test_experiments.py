@@ -9,13 +9,15 @@ import shutil
 import pytest
 import torch
 
-from atc_torchrl.experiments.__main__ import job_threads, main
+from atc_torchrl.commands.experiments import job_threads, main
+from atc_torchrl.experiments.budgets import BUDGETS
 from atc_torchrl.experiments.evals import bluesky_installed
 from atc_torchrl.experiments.runner import EXPERIMENTS
 
 # One case and D2MAV-A in the performance table (actions adds D2MAV, transfer C and D): five training jobs
 # One thread per job: pytest runs two files at once on two cores
 ARGS = ["--budget", "tiny", "--jobs", "1", "--threads", "1", "--cases", "A", "--variants", "d2mav_a"]
+TINY = BUDGETS["tiny"]
 
 
 def rows(path):
@@ -35,7 +37,7 @@ def test_all_writes_every_experiment_with_the_papers_figures(out):
         d = out / name
         assert (d / f"{name}.csv").is_file() and (d / f"{name}.md").is_file(), name
         md = (d / f"{name}.md").read_text()
-        assert "python -m atc_torchrl.experiments " + name in md and "budget tiny" in md
+        assert "python -m atc_torchrl experiments " + name in md and "budget tiny" in md
     for name, png in [("convergence", "curves_A.png"), ("scaling", "scaling.png"), ("actions", "actions.png"),
                       ("transfer", "curves_s0.png")]:
         assert (out / name / png).stat().st_size > 1000, png
@@ -53,7 +55,7 @@ def test_all_writes_every_experiment_with_the_papers_figures(out):
 
     conv = rows(out / "convergence" / "convergence.csv")
     assert [(r["variant"], r["case"], r["paper_episodes"]) for r in conv] == [("d2mav_a", "A", "3994")]
-    assert int(conv[0]["episodes"]) >= 4 and "3,994" in (out / "convergence" / "convergence.md").read_text()
+    assert int(conv[0]["episodes"]) >= TINY.episodes["A"] and "3,994" in (out / "convergence" / "convergence.md").read_text()
 
     scaling = rows(out / "scaling" / "scaling.csv")
     assert {(r["aircraft"], r["mode"]) for r in scaling} == {(n, m) for n in ("4", "8") for m in ("greedy", "sampled")}
@@ -106,16 +108,17 @@ def test_rerun_skips_done_jobs_and_resumes_an_interrupted_one(out, project_log):
 
 def test_a_moved_output_folder_keeps_its_evaluations(out, tmp_path, monkeypatch, project_log):
     """Another clone, or the default relative experiments/: the evaluations made under the old path stay current
-    (none runs again) and the report finds them."""
-    shutil.copytree(out, tmp_path / "moved")
+    (none runs again) and the report finds them. The copy, as a clone, holds no training state (checkpoints/):
+    the done jobs' weights/ are what the report and the evaluations read."""
+    shutil.copytree(out, tmp_path / "moved", ignore=shutil.ignore_patterns("checkpoints"))
     monkeypatch.chdir(tmp_path)
     assert main(["performance", *ARGS, "--out", "moved", "--no-train"]) == 0
     assert "evaluations to run" not in project_log.text
     ours = lambda folder: [(r["policy"], r["convention"], r["mode"], r["score_mean"])  # noqa: E731
                            for r in rows(folder / "performance" / "performance.csv")]
     assert ours(tmp_path / "moved") == ours(out) and all(r[3] != "" for r in ours(out))
-    assert "checkpoint=moved/runs/d2mav_a_A_s0/checkpoints/last.pt" in (tmp_path / "moved" / "performance" /
-                                                                         "performance.md").read_text()
+    assert "checkpoint=moved/runs/d2mav_a_A_s0/weights/last.pt" in (tmp_path / "moved" / "performance" /
+                                                                     "performance.md").read_text()
 
 
 @pytest.mark.parametrize("argv, says", [
@@ -134,7 +137,7 @@ def test_bad_input_is_one_error_line_and_exit_2(argv, says, capsys):
 
 
 def test_ship_writes_a_weights_only_file_the_evaluation_loads(out, tmp_path, capsys):
-    from atc_torchrl.evaluation.cli import main as evaluate
+    from atc_torchrl.commands.evaluate import main as evaluate
 
     dest = tmp_path / "policies" / "d2mav_a_case_A.pt"
     assert main(["ship", str(out / "runs" / "d2mav_a_A_s0"), str(dest)]) == 0
@@ -223,8 +226,8 @@ def test_no_train_evaluates_and_reports_what_is_done_and_trains_nothing(out, pro
         assert main(["convergence", *argv]) == 0
         scores = torch.load(runs / "d2mav_A_s0" / "checkpoints" / "last.pt", weights_only=True)["tracker"]["stats"]
         n = len(scores["score"])
-        rolling = scores["score"][-3:].double().mean().item()  # the tiny budget's window: 3
-        pending = f"in training: {n:,} of 4 episodes (rolling {rolling:.2f})"
+        rolling = scores["score"][-TINY.window:].double().mean().item()
+        pending = f"in training: {n:,} of {TINY.episodes['A']} episodes (rolling {rolling:.2f})"
         assert f"job d2mav_A_s0: {pending}; not trained (--no-train)" in project_log.text
         assert "job d2ma_A_s0: not started; not trained (--no-train)" in project_log.text
         assert not result.exists() and not (runs / "d2ma_A_s0").exists()

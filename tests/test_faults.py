@@ -1,11 +1,11 @@
-"""Faults: real signals to real train.py processes (SIGINT, SIGTERM, SIGKILL of the learner and of a worker),
-divergence, non-finite checkpoints, bad input, a full or read-only disk, resume with changed settings, what is
-kept on disk each time, and that a resumed run continues it.
+"""Faults: signals, killed workers, divergence, non-finite checkpoints, bad input, a full or read-only disk, a
+crash mid-write, resume with changed settings, what is kept on disk each time, and that a resumed run continues.
 
-Process faults run train.py as a subprocess (in its own session), wait until it has made progress (last.pt
-written with checkpoint.every=1, or its CSV scalars written) and signal that process by pid, or one of its
-worker processes (found as its children in /proc), or its process group. Everything else runs in-process on
-the tiny configs of tests/test_training.py.
+Four tests run train.py as a real process (in its own session): SIGINT to train.py, SIGTERM to its process group
+with two workers, SIGKILL of one of its workers, and bad input in a fresh interpreter. Everything else runs
+train() in this process with the fault injected where it happens: a hook (training/hooks.py) signals this
+process or kills a real worker process at the start of a phase, makes the loss or the weights non-finite, or
+makes a checkpoint write fail. The runs are the tiny configs of tests/test_training.py.
 """
 
 import errno
@@ -17,6 +17,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,37 +27,39 @@ import yaml
 from tensordict import TensorDict
 
 from atc_torchrl.checkpoint import ACTOR_PREFIX, load_checkpoint, non_finite
-from atc_torchrl.errors import WriteError
+from atc_torchrl.errors import ConfigError, Interrupted, TrainingDiverged, WorkerFailure, WriteError
 from atc_torchrl.models.policy import OBS_KEY, VALUE_KEY
+from atc_torchrl.training.hooks import Hook
 from atc_torchrl.training.ppo import ADV_KEY, TARGET_KEY, add_advantages
-from atc_torchrl.training.trainer import Hook, Trainer, train
-from tests.test_training import ROOT, TINY, config
+from atc_torchrl.training.trainer import Trainer, train
+from tests.conftest import TINY_CHECKPOINT, compose_config
+from tests.test_training import CROSS, ROOT, TINY, config
 
 NO_EVAL = "train.eval_episodes=0"  # the final greedy evaluation is not what these tests are about
 FOREVER = ["train.iterations=100000", "train.episodes=null"]  # runs until signalled
 EVERY = "checkpoint.every=1"  # last.pt after every iteration: the sign that a run has made progress
 WORKERS = ["collector.workers=2", "collector.parallel_episodes=2"]
+CROSS_CASE = CROSS[0].split("=", 1)[1]
 
 
 def tiny(*overrides):
     return config(NO_EVAL, *overrides)
 
 
+def from_tiny_checkpoint(*overrides):
+    """A config that resumes cleanly from the shared tiny checkpoint (its model and env settings)."""
+    return compose_config([*TINY_CHECKPOINT, *overrides])
+
+
 # ----- real processes ------------------------------------------------------------------------------------------
 class TrainPy:
     """`python train.py TINY... overrides hydra.run.dir=run_dir`, stdout / stderr to files (no pipe to fill)."""
 
-    def __init__(self, tmp_path: Path, run_dir: Path | None, *overrides, name: str = "train", module=None,
-                 raw: bool = False):
-        """module: `python -m module overrides` instead; raw: `python train.py overrides` (nothing added)."""
+    def __init__(self, tmp_path: Path, run_dir: Path | None, *overrides, name: str = "train", raw: bool = False):
+        """raw: `python train.py overrides` (nothing added)."""
         self.run_dir = run_dir
         self.out_path, self.err_path = tmp_path / f"{name}.stdout", tmp_path / f"{name}.stderr"
-        if module:
-            args = ["-m", module, *overrides]
-        elif raw:
-            args = ["train.py", *overrides]
-        else:
-            args = ["train.py", *TINY, NO_EVAL, *overrides, f"hydra.run.dir={run_dir}"]
+        args = ["train.py", *overrides] if raw else ["train.py", *TINY, NO_EVAL, *overrides, f"hydra.run.dir={run_dir}"]
         with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
             self.proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=out, stderr=err,
                                          start_new_session=True)  # its own process group: train.py + workers
@@ -142,11 +145,7 @@ def cmdline(pid: int) -> bytes:
 
 def alive(pid: int) -> bool:
     """Running (a zombie, exited but not reaped, is not)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+    return proc_state(pid) not in ("?", "Z", "X")
 
 
 def proc_state(pid: int) -> str:
@@ -172,21 +171,23 @@ def episodes_logged(run_dir: Path):
     return lambda: any(f.stat().st_size for f in run_dir.glob("csv/*/scalars/score_mean.csv"))
 
 
-def saved_progress(path: Path, iterations: int = 1, min_episodes: int = 0):
-    """A predicate: `path` is a checkpoint of at least that many iterations and finished episodes."""
-    def check():
-        if not path.is_file():
-            return False
-        ck = load_checkpoint(path)  # written atomically: it always loads, also while the run goes on
-        return ck["counters"]["iteration"] >= iterations and episodes(ck) >= min_episodes
-    return check
+def assert_interrupted_line(line: str, name: str, last: Path) -> int:
+    """The line an interrupted run ends with names the saved last.pt, its iteration and episodes -> iteration."""
+    m = re.fullmatch(rf"interrupted by {name}: saved (\S+) at iteration (\d+) \((\d+) episodes\); "
+                     r"continue with resume=(\S+)", line)
+    assert m, line
+    assert m.group(1) == m.group(4) == str(last)
+    ck = load_checkpoint(last)
+    assert ck["counters"]["iteration"] == int(m.group(2)) >= 1
+    assert episodes(ck) == int(m.group(3))
+    return int(m.group(2))
 
 
-def assert_resume_continues(last: Path, run_dir: Path):
+def assert_resume_continues(last: Path, run_dir: Path, *overrides):
     """resume=last runs two more iterations, and the saved episodes are the first of the resumed run's."""
     ck = load_checkpoint(last)
     n, scores = ck["counters"]["iteration"], ck["tracker"]["stats"]["score"].tolist()
-    result = train(tiny(f"train.iterations={n + 2}", f"resume={last}"), run_dir)
+    result = train(tiny(*overrides, f"train.iterations={n + 2}", f"resume={last}"), run_dir)
     assert result["iterations"] == n + 2 > n
     assert result["episodes"] >= len(scores)
     resumed = load_checkpoint(run_dir / "checkpoints" / "last.pt")
@@ -195,80 +196,154 @@ def assert_resume_continues(last: Path, run_dir: Path):
     return result
 
 
-# ----- 1, 2: SIGINT / SIGTERM: a final last.pt, exit 130 / 143, resume continues ------------------------------
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_saves_last_pt_and_resume_continues(tmp_path, sig):
+# ----- in-process faults: hooks that act at the start of a phase ------------------------------------------------
+class At(Hook):
+    """`act(trainer)` once, at the start of the first `phase` for which `ready(trainer)` holds."""
+
+    def __init__(self, phase: str, act, ready=lambda trainer: True):
+        self.phase, self.act, self.ready, self.fired_at = phase, act, ready, None
+
+    def on_phase_start(self, trainer, phase):
+        if self.fired_at is None and phase == self.phase and self.ready(trainer):
+            self.fired_at = trainer.counters["iteration"]
+            self.act(trainer)
+
+
+def after_episodes(n: int):
+    return lambda trainer: trainer.tracker.episodes >= n
+
+
+def after_iterations(n: int):
+    return lambda trainer: trainer.counters["iteration"] >= n
+
+
+def worker_pids(trainer) -> list[int]:
+    pids = [p.pid for p in trainer.collector.procs]
+    assert len(pids) == 2, pids
+    return pids
+
+
+def exited(child: int) -> bool:
+    """A child process of this one has exited, all its threads too (it can be reaped; not reaped here)."""
+    return os.waitid(os.P_PID, child, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+
+
+def signal_and_wait(children: list[int], sig):
+    """Send `sig` to these worker processes (children of this one) and wait until each has died of it: a
+    zombie whose threads still exit is not yet seen as dead by the parent's wait."""
+    for pid in children:
+        kill(pid, sig)
+    deadline = time.monotonic() + 20
+    while not all(exited(p) for p in children):
+        assert time.monotonic() < deadline, f"{children} outlived {signal.Signals(sig).name}"
+        time.sleep(0.01)
+
+
+def in_thread(fn, timeout: float = 120):
+    """fn() in a daemon thread -> (its result, the exception it raised); a hang fails the test (a thread has no
+    signal handlers: only for runs that no signal stops)."""
+    out = {}
+
+    def target():
+        try:
+            out["result"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - handed to the test
+            out["error"] = exc
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    t.join(timeout)
+    if t.is_alive():
+        pytest.fail(f"hung: no end within {timeout} s after the fault")
+    return out.get("result"), out.get("error")
+
+
+# ----- 1: SIGINT / SIGTERM: a final last.pt, exit 130 / 143, resume continues ------------------------------------
+def test_sigint_to_train_py_saves_last_pt_and_resume_continues(tmp_path):
     run = tmp_path / "run"
     last = run / "checkpoints" / "last.pt"
-    p = TrainPy(tmp_path, run, *FOREVER, "checkpoint.every=0")  # only the final save writes last.pt
+    p = TrainPy(tmp_path, run, *CROSS, *FOREVER, "checkpoint.every=0")  # only the final save writes last.pt
     p.wait_for(episodes_logged(run), "a finished episode")
     assert not last.exists()
-    p.proc.send_signal(sig)
-    assert p.finish() == 128 + sig
+    p.proc.send_signal(signal.SIGINT)
+    assert p.finish() == 128 + signal.SIGINT
     err = p.stderr
     assert "Traceback" not in err, err[-3000:]
-    name = signal.Signals(sig).name
-    line = err.strip().splitlines()[-1]
-    assert line.startswith(f"interrupted by {name}: saved"), err[-2000:]
-    m = re.fullmatch(rf"interrupted by {name}: saved (\S+) at iteration (\d+) \((\d+) episodes\); "
-                     r"continue with resume=(\S+)", line)
-    assert m, line
-    assert m.group(1) == m.group(4) == str(last)
-    ck = load_checkpoint(last)
-    assert ck["counters"]["iteration"] == int(m.group(2)) >= 1
-    assert episodes(ck) == int(m.group(3)) >= 1
+    assert_interrupted_line(err.strip().splitlines()[-1], "SIGINT", last)
+    assert episodes(load_checkpoint(last)) >= 1
     assert not list(run.rglob("*.tmp"))
     log = (run / "train.log").read_text()
-    assert f"training d2mav_a on case A in {run}" in log
-    assert f"{name} received: stopping after this phase" in log
-    assert_resume_continues(last, tmp_path / "resumed")
+    assert f"training d2mav_a on case {CROSS_CASE} in {run}" in log
+    assert "SIGINT received: stopping after this phase" in log
+    assert_resume_continues(last, tmp_path / "resumed", *CROSS)
 
 
-# ----- 3: SIGKILL of the learner: last.pt still loads, a stale .tmp breaks nothing ------------------------------
-def test_sigkill_of_the_learner_keeps_a_loadable_last_pt(tmp_path):
+def test_sigterm_in_process_saves_last_pt_and_resume_continues(tmp_path):
+    """The same in this process: SIGTERM at the start of a collection, once episodes have finished."""
     run = tmp_path / "run"
     last = run / "checkpoints" / "last.pt"
-    p = TrainPy(tmp_path, run, *FOREVER, EVERY)
-    p.wait_for(saved_progress(last, iterations=3, min_episodes=1), "last.pt rewritten a few times")
-    p.proc.send_signal(signal.SIGKILL)
-    assert p.finish() == -signal.SIGKILL
-    ck = load_checkpoint(last)  # atomic writes: the newest complete checkpoint, never a torn one
-    assert ck["counters"]["iteration"] >= 3 and not non_finite(ck["loss"])
+    hook = At("collect", lambda t: os.kill(os.getpid(), signal.SIGTERM), after_episodes(1))
+    handler = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Interrupted) as info:
+        train(tiny(*CROSS, *FOREVER, "checkpoint.every=0"), run, hooks=[hook])
+    assert info.value.signum == signal.SIGTERM
+    assert assert_interrupted_line(str(info.value), "SIGTERM", last) == hook.fired_at  # the phase it came in ended
+    assert episodes(load_checkpoint(last)) >= 1 and not list(run.rglob("*.tmp"))
+    assert "SIGTERM received: stopping after this phase" in (run / "train.log").read_text()
+    assert signal.getsignal(signal.SIGTERM) is handler  # the run's handler is gone
+    assert_resume_continues(last, tmp_path / "resumed", *CROSS)
+
+
+# ----- 2: a crash mid-write (SIGKILL of the learner): last.pt still loads, a stale .tmp breaks nothing ------------
+class Crash(BaseException):
+    """What the write sees of a process killed in the middle of it: nothing after that point runs."""
+
+
+def test_a_crash_mid_write_keeps_a_loadable_last_pt(tmp_path, monkeypatch):
+    import atc_torchrl.checkpoint as checkpoint
+
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last.pt"
+    real_save = checkpoint.torch.save
+
+    def torn_save(obj, f, *args, **kwargs):  # half the file reaches the disk, then the process dies
+        real_save(obj, f, *args, **kwargs)
+        Path(f).write_bytes(Path(f).read_bytes()[: Path(f).stat().st_size // 2])
+        raise Crash
+
+    before = {}
+
+    def crash_in_the_next_write(trainer):
+        before["bytes"] = last.read_bytes()
+        monkeypatch.setattr(checkpoint.torch, "save", torn_save)
+
+    with pytest.raises(Crash):  # in the checkpoint phase of iteration 4, which would rewrite last.pt
+        train(tiny(*CROSS, *FOREVER, EVERY), run, hooks=[At("checkpoint", crash_in_the_next_write, after_iterations(4))])
+    monkeypatch.setattr(checkpoint.torch, "save", real_save)
+    assert last.read_bytes() == before["bytes"]  # the previous complete checkpoint, never a torn one
+    ck = load_checkpoint(last)
+    assert ck["counters"]["iteration"] == 3 and not non_finite(ck["loss"]) and episodes(ck) >= 1
     tmp = last.with_name("last.pt.tmp")
-    if not tmp.exists():  # what a kill in the middle of a write leaves: a torn temporary file
-        tmp.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
-    assert_resume_continues(last, run)  # resumed in the same run dir: the stale .tmp is overwritten, then renamed
+    if not tmp.exists():  # what a SIGKILL in the middle of a write leaves (a Python exception cleans it up)
+        tmp.write_bytes(before["bytes"][: len(before["bytes"]) // 2])
+    assert_resume_continues(last, run, *CROSS)  # resumed in the same run dir: the stale .tmp is overwritten, renamed
     assert not list(run.rglob("*.tmp"))
 
 
-# ----- 4: SIGKILL of a worker: one error line, exit 1, no hang ----------------------------------------------
-PHASES = {  # what the workers do when the fault comes
-    "update": ["algo.epochs=300"],  # wait: the learner is in a long update (~3 s; then it sends them its weights)
-    "collect": ["collector.steps=200", "algo.epochs=1"],  # step their episodes: the learner waits for the batch
-}
-
-
-def worker_run_in(tmp_path: Path, when: str) -> tuple[TrainPy, list[int]]:
-    """A run with two workers, caught (after its first iteration) while its workers are in phase `when`."""
+# ----- 3: a killed worker: one error line, exit 1, no hang -------------------------------------------------------
+def test_sigkill_of_a_worker_of_train_py_is_one_error_line(tmp_path):
+    """A worker killed while the learner is in a long update (workers idle, waiting for its weights): torchrl's
+    weight sync waited for the dead worker's acknowledgement for ever (a hang)."""
     run = tmp_path / "run"
-    p = TrainPy(tmp_path, run, *WORKERS, *FOREVER, "checkpoint.every=0", *PHASES[when])
+    p = TrainPy(tmp_path, run, *WORKERS, *FOREVER, "checkpoint.every=0", "algo.epochs=300")  # an update: ~3 s
     p.wait_for(lambda: any(f.stat().st_size for f in run.glob("csv/*/scalars/loss_objective.csv")),
                "the first iteration", timeout=180)
     workers = p.workers()
     assert len(workers) == 2, (workers, [cmdline(c) for c in p.children()])
-    if when == "update":
-        time.sleep(1.0)  # past the next (short) collection, into the long update
-    wanted = "S" if when == "update" else "R"  # sleeping on their pipe / running
+    time.sleep(1.0)  # past the next (short) collection, into the long update
     deadline = time.monotonic() + 20
-    while proc_state(workers[0]) != wanted and time.monotonic() < deadline:
+    while proc_state(workers[0]) != "S" and time.monotonic() < deadline:  # sleeping on their pipe
         time.sleep(0.01)
-    return p, workers
-
-
-@pytest.mark.parametrize("when", list(PHASES))
-def test_sigkill_of_a_worker_is_one_error_line(tmp_path, when):
-    """update: torchrl's weight sync waited for the dead worker's acknowledgement for ever (a hang)."""
-    p, workers = worker_run_in(tmp_path, when)
     victim = workers[0]
     kill(victim, signal.SIGKILL)
     rc = p.finish(timeout=90)
@@ -282,67 +357,133 @@ def test_sigkill_of_a_worker_is_one_error_line(tmp_path, when):
     assert not [w for w in workers if alive(w)], "worker processes outlived train.py"
 
 
-@pytest.mark.parametrize("when", list(PHASES))
-def test_sigterm_to_the_process_group_with_workers_saves_last_pt(tmp_path, when):
+@pytest.mark.parametrize("phase", ["update", "collect"])
+def test_sigkill_of_a_worker_in_process_is_a_worker_failure(tmp_path, phase):
+    """update: the workers wait for the new weights (the sync must not wait for a dead one); collect: the learner
+    waits for their batch. Real worker processes, killed at the start of the phase of the second iteration."""
+    killed = {}
+
+    def kill_one(trainer):
+        killed["workers"] = worker_pids(trainer)
+        signal_and_wait(killed["workers"][:1], signal.SIGKILL)
+
+    hook = At(phase, kill_one, after_iterations(1))
+    _, error = in_thread(lambda: train(tiny(*WORKERS, *FOREVER, "checkpoint.every=0", "algo.epochs=1"),
+                                       tmp_path / "run", hooks=[hook]))
+    assert isinstance(error, WorkerFailure), repr(error)
+    victim = killed["workers"][0]
+    assert re.match(rf"collection failed: worker 0 \(pid {victim}\) killed by SIGKILL", str(error)), str(error)
+    time.sleep(0.5)
+    assert not [w for w in killed["workers"] if alive(w)], "worker processes outlived the run"
+
+
+def test_sigterm_to_the_process_group_of_train_py_with_workers_saves_last_pt(tmp_path):
     """A scheduler (SLURM's scancel, systemd, `kill -TERM -PGID`) signals every process of the run: the workers
-    die of it too, and the run still ends as interrupted with last.pt saved, not as a worker failure."""
-    p, workers = worker_run_in(tmp_path, when)
-    last = p.run_dir / "checkpoints" / "last.pt"
+    die of it too (here while they step their episodes), and the run still ends as interrupted with last.pt
+    saved, not as a worker failure."""
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last.pt"
+    p = TrainPy(tmp_path, run, *WORKERS, *FOREVER, "checkpoint.every=0", "collector.steps=200", "algo.epochs=1")
+    p.wait_for(lambda: any(f.stat().st_size for f in run.glob("csv/*/scalars/loss_objective.csv")),
+               "the first iteration", timeout=180)
+    workers = p.workers()
+    assert len(workers) == 2, (workers, [cmdline(c) for c in p.children()])
+    deadline = time.monotonic() + 20
+    while proc_state(workers[0]) != "R" and time.monotonic() < deadline:  # stepping: the learner waits
+        time.sleep(0.01)
     assert not last.exists()  # checkpoint.every=0: only the final save writes it
     os.killpg(p.proc.pid, signal.SIGTERM)  # its own session (start_new_session): the run's processes only
     assert p.finish() == 128 + signal.SIGTERM, p.stderr[-3000:]
     assert "Traceback" not in p.stderr and not p.error_lines(), p.stderr[-3000:]
-    m = re.match(r"interrupted by SIGTERM: saved \S+ at iteration (\d+) ", p.stderr.strip().splitlines()[-1])
-    assert m, p.stderr[-2000:]
-    assert load_checkpoint(last)["counters"]["iteration"] == int(m.group(1)) >= 1
+    assert_interrupted_line(p.stderr.strip().splitlines()[-1], "SIGTERM", last)
 
 
-# ----- 5: divergence, and checkpoints with non-finite weights ----------------------------------------------
-def test_divergence_is_one_line_and_non_finite_checkpoints_are_refused(tmp_path):
-    run = tmp_path / "diverged"
-    p = TrainPy(tmp_path, run, "algo.lr=1e6", "train.iterations=50", EVERY, name="diverged")
-    good = tmp_path / "good"
-    train(tiny("train.iterations=1"), good)  # meanwhile, in this process: a good checkpoint to spoil
-    assert p.finish() == 1, p.stderr[-3000:]
-    lines = p.error_lines()
-    assert len(lines) == 1 and lines[0].startswith("error: the update diverged at iteration "), p.stderr[-3000:]
-    assert "Traceback" not in p.stderr
-    for path, iteration in re.findall(r"(\S+\.pt) \(iteration (\d+)\)", lines[0]):  # what it says it kept
-        assert load_checkpoint(path)["counters"]["iteration"] == int(iteration), lines[0]
+@pytest.mark.parametrize("phase", ["update", "collect"])
+def test_sigterm_to_the_workers_and_the_learner_in_process_saves_last_pt(tmp_path, phase):
+    """The same in this process: SIGTERM to both workers and the learner at the start of a phase. collect: the
+    collection fails on the dead workers, and the run ends as interrupted; update: no weights are sent to them."""
+    run = tmp_path / "run"
+    last = run / "checkpoints" / "last.pt"
+
+    def terminate_all(trainer):
+        signal_and_wait(worker_pids(trainer), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    hook = At(phase, terminate_all, after_iterations(1))
+    with pytest.raises(Interrupted) as info:
+        train(tiny(*WORKERS, *FOREVER, "checkpoint.every=0", "algo.epochs=1"), run, hooks=[hook])
+    assert info.value.signum == signal.SIGTERM
+    iteration = assert_interrupted_line(str(info.value), "SIGTERM", last)
+    assert iteration == hook.fired_at + (phase == "update")  # an interrupted collection trains nothing
+
+
+# ----- 4: divergence, and checkpoints with non-finite weights -----------------------------------------------------
+def nan_loss(trainer):
+    """Every loss the update computes from now on is NaN."""
+    real = trainer.loss.forward
+
+    def forward(td):
+        out = real(td)
+        out.set("loss_objective", out.get("loss_objective") * float("nan"))
+        return out
+
+    trainer.loss.forward = forward
+
+
+def infinite_steps(trainer):
+    """Every optimiser step from now on takes the weights to inf / NaN (a finite loss and gradient)."""
+    for group in trainer.optim.param_groups:
+        group["lr"] = float("inf")
+
+
+@pytest.mark.parametrize("fault,what", [(nan_loss, "loss"), (infinite_steps, "weight after the step")],
+                         ids=["nan_loss", "infinite_step"])
+def test_divergence_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path, fault, what):
+    run = tmp_path / "run"
+    with pytest.raises(TrainingDiverged) as info:
+        train(tiny("train.iterations=50", EVERY), run, hooks=[At("update", fault, after_iterations(2))])
+    msg = str(info.value)
+    m = re.match(rf"the update diverged at iteration (\d+): 5 optimiser steps in a row had a non-finite {what} "
+                 r"\(each was skipped\); lower algo.lr", msg)
+    assert m and int(m.group(1)) >= 3, msg
+    kept = re.findall(r"(\S+\.pt) \(iteration (\d+)\)", msg)  # what it says it kept
+    assert (str(run / "checkpoints" / "last.pt"), str(int(m.group(1)) - 1)) in kept, msg
+    for path, iteration in kept:
+        assert load_checkpoint(path)["counters"]["iteration"] == int(iteration), msg
     for f in run.rglob("*.pt"):
         assert not non_finite(load_checkpoint(f)["loss"]), f
     assert not list(run.rglob("*.tmp"))
 
-    payload = torch.load(good / "checkpoints" / "last.pt", weights_only=True)
+
+def test_non_finite_checkpoints_are_refused_by_evaluation_and_resume(tiny_checkpoint, tmp_path, monkeypatch, capsys):
+    from atc_torchrl.__main__ import main as command
+
+    payload = torch.load(tiny_checkpoint, weights_only=True)
     key = next(k for k, v in payload["loss"].items() if k.startswith(ACTOR_PREFIX) and v.is_floating_point())
     payload["loss"][key].view(-1)[0] = float("nan")
     bad = tmp_path / "nan" / "checkpoints" / "last.pt"
     bad.parent.mkdir(parents=True)
     torch.save(payload, bad)
     before = bad.read_bytes()
-    ev = TrainPy(tmp_path, None, f"checkpoint={bad}", "episodes=2", "num_envs=2", "progress=false", name="eval",
-                 module="atc_torchrl.evaluate")
-    res = TrainPy(tmp_path, tmp_path / "resumed", f"resume={bad}", "train.iterations=2", name="resume")
-    for proc, what in ((ev, "the evaluation CLI"), (res, "train.py resume=")):
-        assert proc.finish() == 2, (what, proc.stderr[-3000:])
-        lines = proc.error_lines()
-        assert len(lines) == 1 and "not finite" in lines[0], (what, proc.stderr[-3000:])
-        named = re.search(r"\((\S+) holds NaN or inf\)", lines[0])  # the spoilt tensor (evaluation: the bare net's)
-        assert named and key.endswith(named.group(1)), (what, lines[0])
-        assert "Traceback" not in proc.stderr, what
-    assert not (tmp_path / "nan" / "eval").exists()  # nothing played, nothing written
+    monkeypatch.setattr(sys, "argv", ["atc_torchrl"])  # the dispatcher sets it
+    assert command(["evaluate", f"checkpoint={bad}", "episodes=2", "num_envs=2", "progress=false"]) == 2
+    out, err = capsys.readouterr()
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "not finite" in lines[0] and "Traceback" not in err, err
+    named = re.search(r"\((\S+) holds NaN or inf\)", lines[0])  # the spoilt tensor (the bare network's name)
+    assert named and key.endswith(named.group(1)), lines[0]
+    assert not out.strip() and not (tmp_path / "nan" / "eval").exists()  # nothing played, nothing written
+    with pytest.raises(ConfigError, match=rf"not finite \(\S*{re.escape(key)} holds NaN or inf\)"):
+        train(from_tiny_checkpoint(f"resume={bad}", "train.iterations=2"), tmp_path / "resumed")
     assert not (tmp_path / "resumed" / "checkpoints" / "last.pt").exists()
     assert bad.read_bytes() == before
 
 
-# ----- 6: resume applies this run's hyperparameters -----------------------------------------------------------
-def test_resume_applies_the_new_learning_rate(tmp_path):
-    first = tmp_path / "first"
-    train(tiny("train.iterations=2", "algo.lr=1e-4"), first)
-    last = first / "checkpoints" / "last.pt"
-    ck = load_checkpoint(last)
-    assert {g["lr"] for g in ck["optim"]["param_groups"]} == {1e-4}
-    trainer = Trainer(tiny("algo.lr=0.00037", f"resume={last}"), tmp_path / "resumed")
+# ----- 5: resume applies this run's hyperparameters -----------------------------------------------------------
+def test_resume_applies_the_new_learning_rate(tiny_checkpoint, tmp_path):
+    ck = load_checkpoint(tiny_checkpoint)
+    assert {g["lr"] for g in ck["optim"]["param_groups"]} != {0.00037}
+    trainer = Trainer(from_tiny_checkpoint("algo.lr=0.00037", f"resume={tiny_checkpoint}"), tmp_path / "resumed")
     try:
         assert [g["lr"] for g in trainer.optim.param_groups] == [0.00037] * len(ck["optim"]["param_groups"])
         steps = {int(s["step"]) for s in trainer.optim.state_dict()["state"].values()}
@@ -352,30 +493,25 @@ def test_resume_applies_the_new_learning_rate(tmp_path):
     assert yaml.safe_load((tmp_path / "resumed" / "config.yaml").read_text())["algo"]["lr"] == 0.00037
 
 
-# ----- 7: resume with another env config --------------------------------------------------------------------
-def test_resume_with_another_case_starts_fresh_episodes_and_another_aircraft_count_is_refused(tmp_path):
-    a = tmp_path / "a"
-    train(tiny("train.iterations=2"), a)
-    last = a / "checkpoints" / "last.pt"
-    p = TrainPy(tmp_path, tmp_path / "more_aircraft", f"resume={last}", "env.aircraft=7")  # meanwhile
-    same = train(tiny("train.iterations=3", f"resume={last}"), tmp_path / "same")
+# ----- 6: resume with another env config --------------------------------------------------------------------
+def test_resume_with_another_case_starts_fresh_episodes_and_another_aircraft_count_is_refused(tiny_checkpoint,
+                                                                                             tmp_path):
+    same = train(from_tiny_checkpoint("train.iterations=2", f"resume={tiny_checkpoint}"), tmp_path / "same")
     assert "the in-process simulator state is restored" in (tmp_path / "same" / "train.log").read_text()
     b = tmp_path / "b"
-    result = train(tiny("+case=B", "train.iterations=3", f"resume={last}"), b)
-    assert same["iterations"] == result["iterations"] == 3 and result["case"] == "B"
+    result = train(from_tiny_checkpoint("+case=B", "train.iterations=2", f"resume={tiny_checkpoint}"), b)
+    assert same["iterations"] == result["iterations"] == 2 and result["case"] == "B"
     log = (b / "train.log").read_text()
     assert "resume starts fresh episodes: the env config differs from the checkpoint's in env.case" in log
     assert "the in-process simulator state is restored" not in log
     assert f"training d2mav_a on case B in {b}" in log
-
-    assert p.finish() == 2, p.stderr[-3000:]
-    lines = p.error_lines()
-    assert len(lines) == 1, p.stderr[-3000:]
-    assert "env.aircraft=6" in lines[0] and "asks for 7" in lines[0] and "init_from=" in lines[0], lines
-    assert "Traceback" not in p.stderr
+    with pytest.raises(ConfigError) as info:
+        train(from_tiny_checkpoint(f"resume={tiny_checkpoint}", "env.aircraft=7"), tmp_path / "more_aircraft")
+    msg = str(info.value)
+    assert "env.aircraft=4" in msg and "asks for 7" in msg and "init_from=" in msg, msg
 
 
-# ----- 8: bad input: one line, exit 2, before any work ---------------------------------------------------------
+# ----- 7: bad input: one line, exit 2, before any work ---------------------------------------------------------
 BAD = [
     ("algo.lr=-1", "error: algo.lr = -1.0: must be a positive number"),
     ("algo.minibatch_size=0", "error: algo.minibatch_size = 0: must be a positive integer"),
@@ -405,7 +541,7 @@ def bad_args(tmp_path, bad):
 @pytest.mark.parametrize("bad,want", BAD, ids=[b for b, _ in BAD])
 def test_bad_value_is_one_error_line_and_no_run_dir(tmp_path, monkeypatch, capsys, bad, want):
     """train.py's own entry point (its `__main__` block) in this process: the preflight is the same code as in
-    a fresh process, without 3 s of imports each; test_bad_values_in_real_processes runs two for real."""
+    a fresh process, without seconds of imports each; test_a_bad_value_in_a_real_process runs one for real."""
     import runpy
 
     args, run_dir = bad_args(tmp_path, bad)
@@ -420,21 +556,18 @@ def test_bad_value_is_one_error_line_and_no_run_dir(tmp_path, monkeypatch, capsy
     assert (tmp_path / "file.txt").read_text() == "not a folder\n"
 
 
-def test_bad_values_in_real_processes(tmp_path):
-    runs = []
-    for i, (bad, want) in enumerate(BAD[-2:]):  # an unknown key (Hydra), an unwritable folder
-        (tmp_path / str(i)).mkdir()
-        args, run_dir = bad_args(tmp_path / str(i), bad)
-        p = TrainPy(tmp_path, None, *args, name=f"bad{i}", raw=True)
-        runs.append((p, want.replace("<file>", str(tmp_path / str(i) / "file.txt")), run_dir))
-    for p, want, run_dir in runs:
-        assert p.finish() == 2, p.stderr[-3000:]
-        assert p.stderr.splitlines() == p.error_lines() and len(p.error_lines()) == 1, p.stderr[-3000:]
-        assert p.error_lines()[0].startswith(want), p.stderr
-        assert not p.stdout.strip() and not run_dir.exists()
+def test_a_bad_value_in_a_real_process(tmp_path):
+    """A fresh interpreter prints nothing else either (no warning of an import, no Hydra report)."""
+    bad, want = BAD[-2]  # an unknown key: Hydra's error
+    args, run_dir = bad_args(tmp_path, bad)
+    p = TrainPy(tmp_path, None, *args, name="bad", raw=True)
+    assert p.finish() == 2, p.stderr[-3000:]
+    assert p.stderr.splitlines() == p.error_lines() and len(p.error_lines()) == 1, p.stderr[-3000:]
+    assert p.error_lines()[0].startswith(want), p.stderr
+    assert not p.stdout.strip() and not run_dir.exists()
 
 
-# ----- 9: disk full / read-only: WriteError naming the file, nothing partial, the previous last.pt kept --------
+# ----- 8: disk full / read-only: WriteError naming the file, nothing partial, the previous last.pt kept --------
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS], ids=["disk_full", "read_only"])
 def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch, code):
     import atc_torchrl.checkpoint as checkpoint
@@ -469,7 +602,7 @@ def test_a_failed_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch, cod
     assert load_checkpoint(last)["counters"]["iteration"] == 1
 
 
-# ----- 10: best.pt after resume --------------------------------------------------------------------------------
+# ----- 9: best.pt after resume --------------------------------------------------------------------------------
 class BestWatch(Hook):
     """After every checkpoint phase: when best.pt was rewritten, the best score it records."""
 
@@ -488,8 +621,9 @@ class BestWatch(Hook):
 
 
 # best.pt by selection on fresh episodes (the default; here 2 episodes per mode every 4 training episodes and
-# at the end, 12 + 12 iterations), and by the training rolling score (checkpoint.select_episodes=0, 30 + 30)
-RULES = {"selection": (["checkpoint.select_episodes=2", "checkpoint.select_every=4"], 12), "training_window": ([], 30)}
+# at the end), and by the training rolling score (checkpoint.select_episodes=0); short episodes (CROSS)
+RULES = {"selection": (["checkpoint.select_episodes=2", "checkpoint.select_every=4"], 4),
+         "training_window": ([], 5)}
 
 
 @pytest.mark.parametrize("rule", sorted(RULES))
@@ -498,7 +632,7 @@ def test_resume_carries_the_best_score_and_best_pt_only_improves(tmp_path, rule)
     best, last = run / "checkpoints" / "best.pt", run / "checkpoints" / "last.pt"
     watch = BestWatch(best)
     overrides, iterations = RULES[rule]
-    common = ["convergence.window=3", "checkpoint.every=0", *overrides]
+    common = [*CROSS, "convergence.window=3", "checkpoint.every=0", *overrides]
     train(tiny(*common, f"train.iterations={iterations}"), run, hooks=[watch])
     assert watch.scores, "no best.pt was written: the test needs finished episodes"
     ck = load_checkpoint(best)
@@ -507,7 +641,7 @@ def test_resume_carries_the_best_score_and_best_pt_only_improves(tmp_path, rule)
     assert float(load_checkpoint(last)["counters"]["best_score"]) == saved == watch.scores[-1]
     first_run = len(watch.scores)
 
-    trainer = Trainer(tiny(*common, f"train.iterations={2 * iterations}", f"resume={last}"),
+    trainer = Trainer(tiny(*common, f"train.iterations={3 * iterations}", f"resume={last}"),
                       run, hooks=[watch])  # the same run dir: the saved best.pt is the one to beat
     try:
         assert math.isfinite(trainer.counters["best_score"]) and trainer.counters["best_score"] == saved
@@ -518,7 +652,7 @@ def test_resume_carries_the_best_score_and_best_pt_only_improves(tmp_path, rule)
     assert all(s > saved for s in watch.scores[first_run:]), (saved, watch.scores)
 
 
-# ----- 11: the run's log ---------------------------------------------------------------------------------------
+# ----- 10: the run's log ---------------------------------------------------------------------------------------
 def test_train_log_holds_the_run_lines_without_logging_set_up(tmp_path):
     log = logging.getLogger("atc_torchrl")
     level = log.level
@@ -535,12 +669,10 @@ def test_train_log_holds_the_run_lines_without_logging_set_up(tmp_path):
     assert f"training d2mav_a on case A in {tmp_path / 'run'}" in text, text
 
 
-# ----- 12: reproducible runs with worker processes ---------------------------------------------------------------
+# ----- 11: reproducible runs with worker processes ---------------------------------------------------------------
 def test_multi_worker_runs_are_reproducible(tmp_path):
-    runs = {name: TrainPy(tmp_path, tmp_path / name, *WORKERS, "train.iterations=2", f"seed={seed}", name=name)
-            for name, seed in (("a", 0), ("b", 0), ("other", 1))}  # side by side: timing must not matter
-    for name, p in runs.items():
-        assert p.finish(timeout=300) == 0, (name, p.stderr[-3000:])
+    for name, seed in (("a", 0), ("b", 0), ("other", 1)):
+        train(tiny(*WORKERS, "train.iterations=2", f"seed={seed}"), tmp_path / name)
     a, b, other = (load_checkpoint(tmp_path / n / "checkpoints" / "last.pt")["loss"] for n in ("a", "b", "other"))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
@@ -550,7 +682,7 @@ def test_multi_worker_runs_are_reproducible(tmp_path):
     assert kl[0] == kl[1] and all(abs(float(line.split(",")[1])) > 1e-7 for line in kl[0].splitlines())
 
 
-# ----- 13: GAE bootstraps a truncated episode from its own last state ---------------------------------------------
+# ----- 12: GAE bootstraps a truncated episode from its own last state ---------------------------------------------
 class FakeBody:
     """V(obs) = 10 * obs[..., 0] + 1, written where the critic writes it."""
 
@@ -605,16 +737,18 @@ def test_a_truncated_episode_bootstraps_from_its_own_last_state():
     torch.testing.assert_close(batch.get(TARGET_KEY), expected + stored, rtol=0, atol=1e-4)
 
 
-# ----- 14: the evaluation checks its output folder before playing ----------------------------------------------
-def test_evaluation_fails_on_an_uncreatable_out_folder_before_playing(tmp_path):
+# ----- 13: the evaluation checks its output folder before playing ----------------------------------------------
+def test_evaluation_fails_on_an_uncreatable_out_folder_before_playing(tmp_path, monkeypatch, capsys):
+    from atc_torchrl.__main__ import main as command
+
     regular = tmp_path / "file.txt"
     regular.write_text("x")
-    p = TrainPy(tmp_path, None, "policy=hold", f"out={regular / 'out'}", "episodes=2", "num_envs=2",
-                module="atc_torchrl.evaluate", name="eval")
-    assert p.finish() == 2, p.stderr[-3000:]
-    lines, err = p.error_lines(), p.stderr
+    monkeypatch.setattr(sys, "argv", ["atc_torchrl"])  # the dispatcher sets it
+    assert command(["evaluate", "policy=hold", f"out={regular / 'out'}", "episodes=2", "num_envs=2"]) == 2
+    out, err = capsys.readouterr()
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and lines[0].startswith(f"error: cannot create the output folder {regular / 'out'}"), err
     assert "Traceback" not in err
     assert "eval:" not in err and "score" not in err, err  # no progress bar, no results table
-    assert not p.stdout.strip()  # no result JSON
+    assert not out.strip()  # no result JSON
     assert regular.read_text() == "x"

@@ -7,7 +7,7 @@ from tensordict import TensorDict
 from torchrl.objectives import ClipPPOLoss
 
 from atc_torchrl.envs.features import INT_DIST, INT_INT_D_X, INT_OWN_D_X, INT_SPEED, OWN_SPEED
-from atc_torchrl.models import (NETS, D2MANet, D2MAVANet, D2MAVNet, RandomPolicy, make_actor_critic, make_net,
+from atc_torchrl.models import (NETWORKS, D2MANet, D2MAVANet, D2MAVNet, RandomPolicy, make_actor_critic, make_net,
                                 relevance_key, sort_intruders)
 from atc_torchrl.models.policy import (ACTION_KEY, INTRUDER_MASK_KEY, INTRUDERS_KEY, LOG_PROB_KEY, LOGITS_KEY,
                                        MASK_KEY, OBS_KEY, VALUE_KEY)
@@ -28,7 +28,7 @@ def _inputs(lead=(2, 3), k=5, seed=0):
     return obs, intr, mask
 
 
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", sorted(NETWORKS))
 @pytest.mark.parametrize("lead,k", [((4,), 3), ((2, 3, 4), 6), ((2, 4), 0)])
 def test_shapes(name, lead, k):
     logits, value = make_net(name, **SMALL)(*_inputs(lead, k))
@@ -45,7 +45,7 @@ def test_paper_widths():
     assert (net.head.bias == 0).all()  # Keras init: zero biases
 
 
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", sorted(NETWORKS))
 def test_padding_changes_nothing(name):
     net = make_net(name, **SMALL)
     obs, intr, mask = _inputs((3, 4), k=5)
@@ -61,7 +61,7 @@ def test_padding_changes_nothing(name):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
 
 
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", sorted(NETWORKS))
 def test_intruder_order_changes_nothing(name):
     # D2MAV-A by construction; the baselines because they sort the intruders themselves.
     net = make_net(name, **SMALL)
@@ -71,7 +71,7 @@ def test_intruder_order_changes_nothing(name):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
 
 
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", sorted(NETWORKS))
 def test_no_intruders_is_finite_forward_and_backward(name):
     net = make_net(name, **SMALL)
     obs, intr, mask = _inputs((2, 3), k=4)
@@ -245,7 +245,7 @@ def test_ppo_loss_with_every_slot_inactive_is_finite():
     assert all(torch.isfinite(p.grad).all() for p in actor.parameters() if p.grad is not None)
 
 
-@pytest.mark.parametrize("name", sorted(NETS))
+@pytest.mark.parametrize("name", sorted(NETWORKS))
 def test_rows_grouped_by_intruder_count_give_the_one_block_results_and_gradients(name):
     """Large batches run in groups of similar intruder count (ActiveSlotsNet): same outputs, same gradients
     as the network on one padded block, with less padding computed."""

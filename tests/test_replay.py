@@ -4,6 +4,8 @@ aircraft the env counted; the command writes a valid PNG, an animated GIF and th
 episode for the same arguments; bad input is one `error:` line, exit code 2."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,11 +13,11 @@ import pytest
 from PIL import Image
 
 from atc_torchrl import make_env
-from atc_torchrl.evaluation.replay import NO_ACTION, events, record
-from atc_torchrl.evaluation.replay_figures import LOS_COLOR, FrameArtist, gif_frames
+from atc_torchrl.evaluation.recording import NO_ACTION, events, record
+from atc_torchrl.evaluation.recording_figures import LOS_COLOR, FrameArtist, gif_frames
 from atc_torchrl.evaluation.rollout import ConstantPolicy
 from atc_torchrl.models import RandomPolicy
-from atc_torchrl.replay import main
+from atc_torchrl.commands.replay import main
 from atc_torchrl.utils.seeding import derive_seed
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -121,9 +123,8 @@ def test_the_command_writes_a_png_a_gif_and_the_events(tmp_path, capsys):
     assert len(r["events"]["los"]) == r["stats"]["los_pairs"]
 
 
-def test_the_same_arguments_replay_the_same_episode_with_a_checkpoint(tmp_path, capsys):
-    ck = ROOT / "policies" / "d2mav_a_case_B_seed1.pt"
-    args = [f"checkpoint={ck}", "mode=sampled", "seed=4", "gif=false", *ARGS]
+def test_the_same_arguments_replay_the_same_episode_with_a_checkpoint(tiny_checkpoint, tmp_path, capsys):
+    args = [f"checkpoint={tiny_checkpoint}", "mode=sampled", "seed=4", "gif=false", *ARGS]
     runs = [json.loads(_run([*args, f"out={tmp_path / str(k)}"], capsys)[1][-1]) for k in range(2)]
     assert runs[0]["mode"] == "sampled" and runs[0]["case"] == "A" and "gif" not in runs[0]["files"]
     assert runs[0]["stats"] == runs[1]["stats"] and runs[0]["events"] == runs[1]["events"]
@@ -141,6 +142,15 @@ def test_the_same_arguments_replay_the_same_episode_with_a_checkpoint(tmp_path, 
 def test_bad_input_is_one_error_line(argv, says, tmp_path, capsys):
     rc, out, err = _run([*argv, f"out={tmp_path}"], capsys)
     assert rc == 2 and out == [] and len(err) == 1 and err[0].startswith("error: ") and says in err[0], err
+
+
+def test_bad_input_in_a_real_process_is_one_error_line_and_exit_2(tmp_path):
+    """`python -m atc_torchrl replay` as a user runs it: exit code 2 and one `error:` line, nothing else on
+    stderr (no import-time warning or banner), nothing on stdout."""
+    r = subprocess.run([sys.executable, "-m", "atc_torchrl", "replay", "policy=hold", "case=Q", f"out={tmp_path}"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stdout) == (2, ""), r.stderr[-2000:]
+    assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith("error: ") and "unknown case 'Q'" in r.stderr
 
 
 def test_an_unwritable_out_folder_is_one_error_line_before_any_work(tmp_path, capsys):

@@ -15,7 +15,7 @@ from atc_torchrl import make_env
 from atc_torchrl.envs import features as F
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import ConfigError
-from atc_torchrl.evaluation.cli import main as eval_main
+from atc_torchrl.commands.evaluate import main as eval_main
 from atc_torchrl.evaluation.rollout import ConstantPolicy, play
 from atc_torchrl.models import RulesPolicy
 from atc_torchrl.sim.base import ACCELERATE, DECELERATE, HOLD

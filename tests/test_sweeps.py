@@ -10,18 +10,56 @@ from pathlib import Path
 import pytest
 
 import atc_torchrl.config  # noqa: F401  the schemas conf/config.yaml composes
-from atc_torchrl.sweep_summary import FILES, find_jobs, summarize
-from atc_torchrl.sweeps import job_name, main, short_value
+from atc_torchrl.commands.sweep_summary import FILES, find_jobs, summarize
+from atc_torchrl.commands.sweeps import job_name, main, short_value
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["env.aircraft=4", "collector.parallel_episodes=2", "collector.steps=16", "train.episodes=2",
-        "env.compile=false", "checkpoint.select_episodes=0", "train.eval_episodes=0", "logger.wandb.enabled=false",
-        "threads=1"]
+# The smallest jobs that finish episodes: a tiny network, short arrival gaps, two streams of 64 steps (about
+# 2-3 iterations until 2 episodes have ended)
+TINY = ["env.aircraft=4", "env.arrival_min_s=36", "env.arrival_max_s=60", "model.enc_dim=16", "model.hidden_dim=32",
+        "collector.parallel_episodes=2", "collector.steps=64", "train.episodes=2", "env.compile=false",
+        "checkpoint.select_episodes=0", "train.eval_episodes=0", "logger.wandb.enabled=false", "threads=1"]
 
 
-def train(*args, timeout=120):
+def installed(module: str) -> bool:
+    """Whether a module can be imported; find_spec of a dotted name raises when its parent package is absent
+    (hydra_plugins exists only once some Hydra plugin is installed)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+PLUGINS = {name: installed(f"hydra_plugins.{name}") for name in ("hydra_submitit_launcher", "hydra_optuna_sweeper")}
+needs_optuna = pytest.mark.skipif(not PLUGINS["hydra_optuna_sweeper"],
+                                  reason="hydra-optuna-sweeper is not installed (pip install -e '.[optuna]')")
+
+
+def train(*args, timeout=180):
     return subprocess.run([sys.executable, "train.py", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
+
+
+def multirun_in_process(monkeypatch, *args):
+    """`python train.py -m ARGS` in this process: Hydra's basic launcher runs the jobs in the launching process
+    anyway, so only the interpreter start is saved (the 2x2 sweep below is the real-process one). Hydra's own
+    logging setup (a stdout handler on the root logger) is undone after it, for the tests that follow."""
+    import logging
+
+    from hydra.core.global_hydra import GlobalHydra
+
+    from atc_torchrl.commands.train import main as train_main
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    monkeypatch.setattr(sys, "argv", ["train.py", "-m", *args])
+    GlobalHydra.instance().clear()
+    try:
+        train_main(str(ROOT / "conf"))
+    finally:
+        GlobalHydra.instance().clear()
+        root.handlers[:] = handlers
+        root.setLevel(level)
 
 
 def read_csv(path):
@@ -60,18 +98,16 @@ def test_a_2x2_sweep_names_its_jobs_by_their_values_and_ends_with_a_summary(tmp_
     assert (tmp_path / "learning_curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.skipif(importlib.util.find_spec("hydra_plugins.hydra_optuna_sweeper") is None,
-                    reason="hydra-optuna-sweeper is not installed (pip install -e '.[optuna]')")
-def test_an_optuna_sweep_names_trials_by_their_rounded_samples(tmp_path):
-    r = train("-m", "hydra/sweeper=score", "algo.lr=interval(1e-4,1e-3)", "hydra.sweeper.n_trials=2",
-              "+case=A", *TINY, f"hydra.sweep.dir={tmp_path}")
-    assert r.returncode == 0, r.stderr[-2000:]
+@needs_optuna
+def test_an_optuna_sweep_names_trials_by_their_rounded_samples(tmp_path, monkeypatch):
+    multirun_in_process(monkeypatch, "hydra/sweeper=score", "algo.lr=interval(1e-4,1e-3)", "hydra.sweeper.n_trials=2",
+                        "+case=B", *TINY, f"hydra.sweep.dir={tmp_path}")
     jobs = find_jobs(tmp_path)
     assert [j.num for j in jobs] == [0, 1]
     for j in jobs:
         sampled = float(j.overrides["algo.lr"])
         assert 1e-4 <= sampled <= 1e-3 and j.result["status"] == "done"
-        key, _, value = j.dir.name.partition("_")[2].partition("=")  # +case=A is constant: not in the name
+        key, _, value = j.dir.name.partition("_")[2].partition("=")  # +case=B is constant: not in the name
         assert j.dir.name.partition("_")[0] == str(j.num) and key == "algo.lr"
         named = float(value)  # the sample to 3 significant digits
         assert named == pytest.approx(sampled, rel=5e-3) and float(f"{named:.3g}") == named
@@ -122,7 +158,7 @@ def test_summary_of_job_folders_after_the_fact(tmp_path, capsys):
 
 
 def test_a_bad_multirun_dir_is_one_error_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "atc_torchrl.sweeps", "summarize", str(tmp_path / "missing")],
+    r = subprocess.run([sys.executable, "-m", "atc_torchrl", "sweeps", "summarize", str(tmp_path / "missing")],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert (r.returncode, r.stdout) == (2, "")
     assert r.stderr == f"error: {tmp_path / 'missing'} is not a folder: pass a sweep dir (hydra.sweep.dir, e.g. " \
@@ -146,18 +182,12 @@ def compose_hydra(*overrides):
         return compose("config", overrides=list(overrides), return_hydra_config=True)
 
 
-PLUGINS = {name: importlib.util.find_spec(f"hydra_plugins.{name}") is not None
-           for name in ("hydra_submitit_launcher", "hydra_optuna_sweeper")}
-
-
 @pytest.mark.skipif(not all(PLUGINS.values()), reason=f"a plugin is not installed ({PLUGINS}): "
                     "pip install -e '.[launchers,optuna]'")
 def test_the_slurm_launcher_composes_with_the_optuna_sweeper():
-    r = train("hydra/launcher=slurm", "hydra/sweeper=score", "--cfg", "hydra")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert "_target_: hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher" in r.stdout
-    assert "hydra_plugins.hydra_optuna_sweeper" in r.stdout
     cfg = compose_hydra("hydra/launcher=slurm", "hydra/sweeper=score", "threads=3", "collector.workers=2")
+    assert cfg.hydra.launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+    assert cfg.hydra.sweeper._target_.startswith("hydra_plugins.hydra_optuna_sweeper.")
     launcher = cfg.hydra.launcher  # resources per job: threads + workers cores, no GPU on a CPU run
     assert (launcher.cpus_per_task, launcher.gpus_per_node, launcher.timeout_min) == (5, 0, 240)
     from hydra.utils import instantiate

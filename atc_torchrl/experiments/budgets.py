@@ -51,10 +51,10 @@ BUDGETS = {
     ),
     "tiny": Budget(
         name="tiny",
-        episodes={"A": 4, "B": 4, "C": 4, "D": 4},
-        eval_episodes=4,
+        episodes={"A": 2, "B": 2, "C": 2, "D": 2},
+        eval_episodes=2,
         scaling_aircraft=(4, 8),
-        aircraft=6,
+        aircraft=4,
         window=3,
         # short batches of 2 episode streams, eager env (no compile), no selection episodes for best.pt
         train=("collector.steps=64", "collector.parallel_episodes=2", "env.compile=false",
