@@ -2,8 +2,6 @@
 and played to their end, each ending exactly once. And the weights-only policy files (policies/): they start
 runs (init_from=) but are refused by resume= with the fix."""
 
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -12,7 +10,8 @@ from atc_torchrl.errors import ConfigError
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.training.collect import make_collector, worker_start_method
 from atc_torchrl.training.trainer import train
-from tests.test_training import CROSS, ROOT, assert_identical, config
+from tests.conftest import TINY_CHECKPOINT, compose_config
+from tests.test_training import CROSS, ROOT, config
 
 CROSS_ENV = {"case": str(ROOT / "tests" / "data" / "cross.yaml"), "aircraft": 4, "compile": False}
 
@@ -51,17 +50,15 @@ def test_whole_episodes_with_worker_processes_is_one_error():
         to_train_config(config("collector.whole_episodes=true", "collector.workers=2"))
 
 
-def test_resume_from_a_weights_only_policy_file_names_init_from(tmp_path):
-    from atc_torchrl.checkpoint import load_checkpoint, save_checkpoint
+def test_resume_from_a_weights_only_policy_file_names_init_from(tiny_checkpoint, tmp_path):
+    from atc_torchrl.checkpoint import save_checkpoint
 
-    run = tmp_path / "run"
-    train(config(*CROSS, "train.iterations=1"), run)
-    ck = load_checkpoint(run / "checkpoints" / "last.pt")
+    ck = load_checkpoint(tiny_checkpoint)
     small = tmp_path / "policy.pt"
     save_checkpoint(small, {k: ck[k] for k in ("config", "loss")})
     with pytest.raises(ConfigError, match="init_from="):
-        train(config(*CROSS, "train.iterations=1", f"resume={small}"), tmp_path / "resumed")
-    result = train(config(*CROSS, "train.iterations=1", f"init_from={small}"), tmp_path / "init")
+        train(compose_config([*TINY_CHECKPOINT, f"resume={small}"]), tmp_path / "resumed")
+    result = train(compose_config([*TINY_CHECKPOINT, f"init_from={small}"]), tmp_path / "init")
     assert result["iterations"] == 1
 
 
@@ -71,13 +68,3 @@ def test_workers_fork_on_the_fast_simulator_and_spawn_for_bluesky():
     assert worker_start_method("auto", "vector") == ("spawn" if torch.cuda.is_initialized() else "fork")
     assert worker_start_method("auto", "bluesky") == "spawn"
     assert worker_start_method("spawn", "vector") == "spawn" and worker_start_method("fork", "bluesky") == "fork"
-
-
-def test_spawned_workers_train_like_forked_ones(tmp_path):
-    """The two start methods give the same run: the workers seed themselves from the run seed."""
-    runs = {m: train(config("collector.workers=2", "train.iterations=1", f"collector.start_method={m}"),
-                     tmp_path / m) for m in ("fork", "spawn")}
-    assert runs["fork"]["iterations"] == runs["spawn"]["iterations"] == 1
-    fork, spawn = (load_checkpoint(tmp_path / m / "checkpoints" / "last.pt") for m in ("fork", "spawn"))
-    assert fork["counters"]["frames"] == spawn["counters"]["frames"] > 0
-    assert_identical(fork["loss"], spawn["loss"], "loss")

@@ -1,5 +1,7 @@
 """The fast advisory path (models.inference.Advisor) gives exactly LogitsPolicy's greedy actions on real
-observations: sectors of cases A and C filled to 30 and 100 aircraft, flown on by the Advisor's own advice."""
+observations: sectors of cases A and C filled to 30 and 100 aircraft, flown on by the Advisor's own advice.
+Eager on every shape of those sectors; compiled (one graph per bucket, seconds of compile each) on one sector:
+its full traffic (all slots, no gather) and a half-full one (gathered rows)."""
 
 import pytest
 import torch
@@ -15,13 +17,16 @@ KEYS = ("observation", "intruders", "intruder_mask", "mask")
 
 @pytest.fixture(scope="module")
 def net():
+    """The paper's widths (the shapes the compiled graph is built for), its head's bias centred on a full
+    sector's logits: a fresh network's logits barely depend on the observation (its greedy action would be 0
+    everywhere, and a wrong row or slot would not show); centred, the action varies from aircraft to aircraft."""
     torch.manual_seed(0)
-    return make_net("d2mav_a").eval()  # the paper's widths: the shapes the compiled graph is built for
-
-
-@pytest.fixture(scope="module")
-def fast(net):
-    return Advisor(net)  # one for all tests: its graphs are shared by every observation of the same shape
+    net = make_net("d2mav_a").eval()
+    _, full = observations("C", 30, Advisor(net, compile=False), held=1)
+    with torch.no_grad():
+        logits, _ = net(*(full[0]["agents", k][0] for k in KEYS[:3]))
+        net.head.bias[: logits.shape[-1]] -= logits.mean(0)
+    return net
 
 
 def observations(case, aircraft, advisor, held=8):
@@ -42,16 +47,26 @@ def actions(advisor, td):
 
 @pytest.mark.parametrize("case", ["A", "C"])
 @pytest.mark.parametrize("aircraft", [30, 100])
-def test_equal_to_logits_policy(net, fast, case, aircraft):
+def test_eager_equal_to_logits_policy(net, case, aircraft):
     policy, eager = LogitsPolicy(net, greedy=True), Advisor(net, compile=False)
     ramp, full = observations(case, aircraft, eager)
-    for td in ramp[::3] + full:  # eager: every shape (rows 1..N, widths 1..K) of the ramp too
+    for td in ramp[::3] + full:  # every shape (rows 1..N, widths 1..K) of the ramp, both paths (gather, all slots)
         assert torch.equal(actions(eager, td), policy(td.clone())["agents", "action"])
+
+
+def test_compiled_equal_to_logits_policy(net):
+    aircraft = 100
+    policy, fast = LogitsPolicy(net, greedy=True), Advisor(net)
+    ramp, full = observations("C", aircraft, Advisor(net, compile=False), held=2)
     half = min(ramp, key=lambda td: abs(int(td["agents", "mask"].sum()) - aircraft // 2))
     assert row_bucket(int(half["agents", "mask"].sum())) < aircraft  # the Advisor gathers its rows
-    for td in full + [half]:  # compiled: the full sector (all slots, no gather) and a half-full one (gathered rows)
-        assert torch.equal(actions(fast, td), policy(td.clone())["agents", "action"])
-    assert 1 <= len(fast._graphs) <= 8  # (rows, width) buckets, not one graph per observation
+    for td in full + [half, full[0]]:  # full[0] again: its graph is reused, not compiled anew
+        want = policy(td.clone())["agents", "action"]
+        assert torch.equal(actions(fast, td), want)
+        assert len(want[td["agents", "mask"]].unique()) > 1  # mixed actions: a wrong row or slot shows
+    keys = list(fast._graphs)  # (slots, K, rows, intruder columns)
+    assert any(rows == slots for slots, _, rows, _ in keys) and any(rows < slots for slots, _, rows, _ in keys)
+    assert len(keys) <= 3  # (rows, width) buckets, not one graph per observation
 
 
 def test_empty_and_batched(net):

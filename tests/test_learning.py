@@ -4,13 +4,11 @@ tests/data/cross.yaml: two 60 nm routes crossing at 90 deg at their midpoints; t
 route enter together at t = 0 at (nearly) the same distance from the crossing, so holding speed always loses
 that pair (score 0 of 2); a policy that splits their speeds saves it (score 2).
 
-Measured on this case (64 evaluation episodes, eval seed 1): always-hold 0.0; uniform random 0.31 / 0.47 /
-0.44 (action seeds 0, 1, 2); the trained policy after 60 iterations with entropy_coef 0.03 (which keeps PPO
-out of "hold everything", where it stayed for 120 iterations at 1e-4 with some seeds), sampled from its
-logits: 2.0, 2.0, 1.97, 2.0, 1.97, 2.0, 2.0, 1.84 for training seeds 0..7 (14-16 s of training each). The
-greedy (argmax) policy scores 0 or 2 depending on the seed: both aircraft of the symmetric pair may get the
-same argmax, so the learnt split is in the sampling; the sampled policy is the one PPO optimises and plays.
-Thresholds: trained >= 1.5, and >= random + 1.0; random < 1.0 and hold < 0.5 (floors that make them mean it).
+Floors that make each score mean it: always-hold < 0.5 (it loses the pair), uniform random < 1.0 (it splits
+the pair now and then), the policy PPO trained (40 iterations, seed 0, sampled from its logits: the policy PPO
+optimises and plays) >= 1.5 and >= random + 1.0. entropy_coef 0.03 keeps PPO out of "hold everything", where a
+small entropy bonus can leave it. The greedy (argmax) policy is not scored: both aircraft of the symmetric pair
+may get the same argmax, so the learnt split is in the sampling.
 """
 
 from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
@@ -28,7 +26,7 @@ CASE = [
 
 
 def test_ppo_beats_always_hold_and_random_on_a_small_crossing(tmp_path):
-    cfg = config(*CASE, "train.iterations=60", "train.episodes=null")
+    cfg = config(*CASE, "train.iterations=40", "train.episodes=null")
     train(cfg, tmp_path)
     net = network_from_checkpoint(load_checkpoint(tmp_path / "checkpoints" / "last.pt"), "last.pt")[0]
     env_cfg = dict(cfg["env"], compile=False)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 import atc_torchrl.config  # noqa: F401  the schemas conf/config.yaml composes
 from atc_torchrl.commands.sweep_summary import FILES, find_jobs, summarize
@@ -92,6 +93,8 @@ def test_a_2x2_sweep_names_its_jobs_by_their_values_and_ends_with_a_summary(tmp_
         result = json.loads((tmp_path / row["dir"] / "result.json").read_text())
         assert float(row["score_rolling"]) == pytest.approx(result["score_rolling"], rel=1e-3)
         assert int(row["episodes"]) == result["episodes"] >= 2
+        job_cfg = yaml.safe_load((tmp_path / row["dir"] / "config.yaml").read_text())  # the values reached the run
+        assert (result["case"], job_cfg["algo"]["lr"]) == (row["case"], float(row["algo.lr"]))
     md = (tmp_path / "summary.md").read_text()
     assert "| job | case | algo.lr | score_rolling |" in md and "| 3 | B | 3e-4 |" in md  # the varying keys only
     assert all(len(j.curve[0]) > 0 for j in find_jobs(tmp_path))  # every job's CSV episode log was read

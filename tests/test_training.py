@@ -1,17 +1,15 @@
-"""Training end to end: train.py runs (in-process and with worker processes), resume equals an uninterrupted
-run, bad checkpoints get one clear error, the sweep runs, best.pt is selected on fresh episodes of its own
+"""Training end to end: train.py runs (in this process; with forked or spawned worker processes), resume equals
+an uninterrupted run, bad checkpoints get one clear error, best.pt is selected on fresh episodes of its own
 seed stream (by the lower of the greedy and sampled scores), or by the training window when selection is off."""
 
 import json
 import math
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-import yaml
 from hydra import compose, initialize_config_dir
 
 from atc_torchrl.errors import ConfigError
@@ -41,13 +39,6 @@ def config(*overrides):
         return OmegaConf.to_container(compose("config", overrides=[*TINY, *overrides]), resolve=True)
 
 
-def run_train_py(tmp_path, *overrides, timeout=300):
-    cmd = [sys.executable, "train.py", *TINY, *overrides, f"hydra.run.dir={tmp_path}"]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.strip().splitlines()[-1]), p
-
-
 def _csv(run_dir, name):
     paths = list((run_dir / "csv").rglob(f"{name}.csv"))
     assert len(paths) == 1, f"{name}.csv: {paths or 'not written'}"
@@ -55,9 +46,14 @@ def _csv(run_dir, name):
     return [(int(step), float(v)) for step, v in (line.split(",") for line in path.read_text().splitlines())]
 
 
-def test_train_py_in_process_writes_run_dir_and_result(tmp_path):
-    result, _ = run_train_py(tmp_path, *CROSS, "train.iterations=3", "train.eval_episodes=4",
-                             "logger.wandb.enabled=true")
+def test_train_py_in_process_writes_run_dir_and_result(tmp_path, monkeypatch, capsys):
+    """train.py's Hydra app in this process (run_train_py_here), W&B on (offline): the run dir, result.json,
+    the final evaluation, the CSV scalars and the W&B offline run."""
+    code, out, err = run_train_py_here(monkeypatch, capsys, *TINY, *CROSS, "train.iterations=3",
+                                       "train.eval_episodes=4", "logger.wandb.enabled=true",
+                                       f"hydra.run.dir={tmp_path}")
+    assert code == 0, err[-3000:]
+    result = json.loads(out.strip().splitlines()[-1])  # the last stdout line is the result JSON
     assert result["iterations"] == 3 and result["case"] == CROSS[0].split("=", 1)[1]
     for name in ("config.yaml", "result.json", "checkpoints/last.pt"):
         assert (tmp_path / name).is_file(), name
@@ -81,14 +77,19 @@ def test_train_py_in_process_writes_run_dir_and_result(tmp_path):
     assert list((tmp_path / "wandb").glob("offline-run-*")), "W&B offline run missing"
 
 
-def test_train_with_worker_processes(tmp_path):
-    """train() with two spawned collector workers, in this process (tests/test_faults.py runs train.py with
-    workers for real: reproducibility, signals, a killed worker)."""
-    result = train(config("collector.workers=2", "train.iterations=2"), tmp_path)
-    assert result["iterations"] == 2
-    ck = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
-    assert ck["counters"]["iteration"] == 2 and ck["counters"]["frames"] == 2 * 4 * 16  # 2 workers x 2 episodes
-    assert "env" not in ck  # worker simulators are not checkpointed: resume starts fresh episodes there
+def test_train_with_worker_processes_forked_or_spawned(tmp_path):
+    """train() with two collector workers, in this process, forked and spawned (tests/test_faults_*.py run
+    train.py with workers for real: reproducibility across seeds, signals, a killed worker). The two start
+    methods give the same run bit for bit: the workers seed themselves from the run seed."""
+    runs = {m: train(config("collector.workers=2", "train.iterations=2", f"collector.start_method={m}"),
+                     tmp_path / m) for m in ("fork", "spawn")}
+    assert runs["fork"]["iterations"] == runs["spawn"]["iterations"] == 2
+    fork, spawn = (load_checkpoint(tmp_path / m / "checkpoints" / "last.pt") for m in ("fork", "spawn"))
+    for ck in (fork, spawn):
+        assert ck["counters"]["iteration"] == 2 and ck["counters"]["frames"] == 2 * 4 * 16  # 2 workers x 2 episodes
+        assert "env" not in ck  # worker simulators are not checkpointed: resume starts fresh episodes there
+    for key in ("loss", "optim", "tracker"):
+        assert_identical(fork[key], spawn[key], key)
 
 
 def assert_identical(a, b, where="checkpoint"):
@@ -154,6 +155,8 @@ def run_train_py_here(monkeypatch, capsys, *args) -> tuple[int, str, str]:
     import logging
     import runpy
 
+    from hydra.core.global_hydra import GlobalHydra
+
     # Hydra's job logging and train.py's setup_logging configure the process's loggers (root handlers bound to
     # this test's captured streams): put every logger back as it was, so that later tests see no trace of it.
     loggers = [logging.getLogger(), *(v for v in logging.Logger.manager.loggerDict.values() if isinstance(v, logging.Logger))]
@@ -161,11 +164,13 @@ def run_train_py_here(monkeypatch, capsys, *args) -> tuple[int, str, str]:
     monkeypatch.setattr(sys, "argv", ["train.py", *args])
     monkeypatch.setenv("TORCHRL_CONSOLE_STREAM", os.environ.get("TORCHRL_CONSOLE_STREAM", "stderr"))
     code = 0
+    GlobalHydra.instance().clear()
     try:
         runpy.run_path(str(ROOT / "train.py"), run_name="__main__")
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     finally:
+        GlobalHydra.instance().clear()  # so that the next compose (config()) starts afresh
         for lg, handlers, level, propagate, disabled in saved:
             lg.handlers[:] = handlers
             lg.setLevel(level)
@@ -176,17 +181,6 @@ def run_train_py_here(monkeypatch, capsys, *args) -> tuple[int, str, str]:
         torch.set_num_threads(1)  # the runs set threads= for this process
     out, err = capsys.readouterr()
     return code, out, err
-
-
-def test_sweep_runs_every_combination(tmp_path, monkeypatch, capsys):
-    code, _, err = run_train_py_here(monkeypatch, capsys, "-m", *TINY, "+case=A,B", "algo.lr=1e-4,3e-4",
-                                     "train.iterations=1", f"hydra.sweep.dir={tmp_path}")
-    assert code == 0, err[-3000:]
-    results = sorted(tmp_path.rglob("result.json"))
-    assert len(results) == 4
-    runs = sorted((json.loads(r.read_text())["case"], yaml.safe_load((r.parent / "config.yaml").read_text())["algo"]["lr"])
-                  for r in results)
-    assert runs == [("A", 1e-4), ("A", 3e-4), ("B", 1e-4), ("B", 3e-4)]
 
 
 def test_train_py_bad_override_is_one_clear_error(tmp_path, monkeypatch, capsys):
