@@ -42,12 +42,20 @@ from atc_torchrl.commands.policy_source import env_config, load_source
 from atc_torchrl.config import require_device, typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import WriteError
+from atc_torchrl.sim.scenario import per_hour, traffic_range
 
 log = logging.getLogger("atc_torchrl")
 CONFIG_DIR = CONF / "commands"  # evaluate.yaml: the schema plus Hydra's settings for this command
 INTERRUPTED = ("rerun the same command to go on (an evaluation of one episode at a time, BlueSky's, resumes "
                "after its last finished episode)")
 
+
+
+def _traffic(r) -> str:
+    """The traffic as the user set it and in aircraft an hour per route."""
+    lo, hi = r["arrivals_per_hour_per_route"]
+    return (f"{r['traffic']}x ({lo:g} aircraft/h per route)" if lo == hi else
+            f"{r['traffic'][0]}-{r['traffic'][1]}x per episode ({lo:g}-{hi:g} aircraft/h per route)")
 
 def run(cfg: DictConfig, overrides: list[str]) -> dict:
     """Build the policy and environment, play each mode, report. Returns the result dict (already emitted)."""
@@ -93,7 +101,10 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
                                                 desc=f"eval {m}" if m != "scripted" else "eval", resume=resume)
     first = summaries[modes[0]]
     write_episodes(out / "episodes.csv", raws, first["episodes"])
-    result = {**what, "case": env.case, "aircraft": env.aircraft, "seed": seed, "modes": modes,
+    lo, hi = traffic_range(env.traffic)
+    traffic = {"traffic": env.traffic, "arrivals_per_hour_per_route": [
+        round(per_hour(env.arrival_min_s, env.arrival_max_s, x), 2) for x in (lo, hi)]}
+    result = {**what, "case": env.case, "aircraft": env.aircraft, **traffic, "seed": seed, "modes": modes,
               "episodes": first["episodes"], "eval_seed": first["eval_seed"], "simulator": first["simulator"],
               **summaries, "out": str(out)}
     if opts.export_scn:  # the first mode's policy: greedy when both are played
@@ -157,7 +168,7 @@ def print_table(r: dict):
     rows = [
         ("policy", [r["checkpoint"] or r["policy"]]),
         ("setting", [f"case {r['case']}, {r['aircraft']} aircraft, {r['episodes']} episodes{same}, seed {r['seed']}, "
-                     f"{r['simulator']} simulator"]),
+                     f"{r['simulator']} simulator, traffic {_traffic(r)}"]),
         *([("", modes)] if modes != ["scripted"] else []),
         ("score", each(lambda x: f"{x['score_mean']:.3f} +- {x['score_std']:.3f}")),
         ("score median", each(lambda x: f"{x['score_median']:g}")),

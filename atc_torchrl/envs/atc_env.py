@@ -29,7 +29,7 @@ from atc_torchrl.envs.simulators import make_simulator
 from atc_torchrl.errors import ConfigError, Interrupted, SimulatorError, report_failure
 from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import make_dynamics
-from atc_torchrl.sim.scenario import arrival_gap_steps
+from atc_torchrl.sim.scenario import arrival_gap_steps, check_route_capacity, traffic_range
 from atc_torchrl.utils.memory import retain_freed_memory
 
 # Compiled steps of this many episodes and more keep freed memory in the heap (retain_freed_memory): their
@@ -49,12 +49,18 @@ class ATCEnv(EpisodeResets, EnvBase):
         self.sectors = SectorSet(resolve_case(cfg.case)).to(self.device)
         self.dynamics = make_dynamics(cfg.performance, **cfg.dynamics)
         self.sim = sim or make_simulator(cfg, self.sectors, self.dynamics, num_envs)
-        self.gap_min, self.gap_max = arrival_gap_steps(cfg.arrival_min_s, cfg.arrival_max_s, cfg.step_s)
+        lo, hi = traffic_range(cfg.traffic)
+        # a fixed multiplier scales the gap bounds (the same draws as env.arrival_*_s set to them); a range
+        # is drawn per episode (draw_arrivals)
+        self.traffic = None if lo == hi else (lo, hi)
+        scale = lo if lo == hi else 1.0
+        self.gap_min, self.gap_max = arrival_gap_steps(cfg.arrival_min_s / scale, cfg.arrival_max_s / scale, cfg.step_s)
+        check_route_capacity(cfg, hi, self.dynamics.tas_init)
         self.num_envs, self.m, self.k = num_envs, cfg.aircraft, cfg.max_intruders
         self.episodes_started = 0  # with the env seed, names an episode to replay (failure messages)
         # Every aircraft flies at >= the envelope's minimum speed, so an episode ends within this many steps.
         longest = float(self.sectors.length.max())
-        self.max_steps = self.gap_max * cfg.aircraft + math.ceil(longest * 3600 / self.dynamics.tas_min / cfg.step_s) + 2
+        self.max_steps = math.ceil(self.gap_max / (lo if self.traffic else 1.0)) * cfg.aircraft + math.ceil(longest * 3600 / self.dynamics.tas_min / cfg.step_s) + 2
         self._make_specs()
         self.state = self._empty_state()
         self._obs = None  # the last observation, returned by resets that touch no episode

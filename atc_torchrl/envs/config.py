@@ -62,6 +62,9 @@ class EnvConfig:
     step_s: float = 12.0  # decision interval (s)
     arrival_min_s: float = 180.0  # per-route inter-arrival time, uniform in [min, max] in whole steps
     arrival_max_s: float = 360.0
+    # traffic density as a multiplier of that arrival rate (1 = the paper's, 2 = twice as many aircraft an hour
+    # per route: gaps of 90-180 s); a range [lo, hi] draws each episode's multiplier uniformly in it
+    traffic: Any = 1.0
     goal_radius_nm: float = 5.0  # an aircraft leaves within this distance of its route end
     los_nm: float = 3.0  # separation minimum
     # continuous: every pair, closest approach of the two motions within each step (physical; default).
@@ -84,6 +87,23 @@ class EnvConfig:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     bluesky: BlueSkyConfig = field(default_factory=BlueSkyConfig)
 
+    def _check_traffic(self):
+        from atc_torchrl.sim.scenario import traffic_range
+
+        try:
+            lo, hi = traffic_range(self.traffic)
+            ok = all(math.isfinite(x) and x > 0 for x in (lo, hi)) and lo <= hi
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ConfigError(f"env.traffic = {self.traffic!r}: give a positive multiplier of the arrival rate "
+                              f"(env.traffic=2: twice the paper's) or a range drawn per episode (env.traffic=[1,3])")
+        if lo != hi or isinstance(self.traffic, (list, tuple)):
+            self.traffic = [lo, hi]
+        if round(self.arrival_min_s / hi / self.step_s) < 1:
+            raise ConfigError(f"env.traffic = {self.traffic!r}: arrivals {self.arrival_min_s / hi:.1f} s apart are "
+                              f"under one {self.step_s} s step; lower it or raise env.arrival_min_s")
+
     def __post_init__(self):
         positive = ("step_s", "arrival_min_s", "arrival_max_s", "los_nm", "goal_radius_nm")
         for name in positive:
@@ -100,6 +120,7 @@ class EnvConfig:
             )
         if round(self.arrival_min_s / self.step_s) < 1:
             raise ConfigError(f"env.arrival_min_s = {self.arrival_min_s}: must be at least one step ({self.step_s} s)")
+        self._check_traffic()
         from atc_torchrl.sim.dynamics import PERFORMANCE_MODELS
 
         if self.performance not in PERFORMANCE_MODELS:

@@ -24,7 +24,7 @@ class EpisodeResets:
         ns = self.sectors.num_routes.shape[0]
         sector = torch.randint(0, ns, (n,), generator=self.rng, device=self.device)
         arrival, local = draw_arrivals(self.sectors.num_routes[sector], self.m, self.gap_min, self.gap_max, self.rng,
-                                       self._routes_max)
+                                       self._routes_max, self.traffic)
         st["sector"] = sector
         st["arrival"] = arrival
         st["route"] = self.sectors.route_offset[sector].unsqueeze(-1) + local
