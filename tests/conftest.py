@@ -69,9 +69,12 @@ def project_log(caplog):
     """caplog listening to the project's logger for the whole test, at INFO: that logger does not propagate
     (utils/report.py gives it a stderr handler of its own), so caplog's root handler never sees it."""
     log = logging.getLogger("atc_torchrl")
-    level = log.level
+    level, propagate = log.level, log.propagate
     log.setLevel(logging.INFO)  # not the bare attribute: setLevel also clears the logger's cached isEnabledFor
+    log.propagate = False  # before any command set the logger up it propagates: caplog would see each record twice
     log.addHandler(caplog.handler)
     yield caplog
     log.removeHandler(caplog.handler)
     log.setLevel(level)
+    log.propagate = propagate
+
