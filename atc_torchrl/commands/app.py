@@ -159,11 +159,12 @@ def env_overrides(overrides: list[str], cfg) -> dict:
     """The env fields given on the command line (env.a.b=...), with their composed (typed) values."""
     from omegaconf import OmegaConf
 
-    out = {}
+    out, env = {}, None
     for o in overrides:
         key = o.lstrip("+~").split("=", 1)[0]
         if key.startswith("env."):
-            value = OmegaConf.to_container(cfg, resolve=True)["env"]
+            env = OmegaConf.to_container(cfg, resolve=True)["env"] if env is None else env
+            value = env
             for part in key[4:].split("."):
                 value = value[part]
             out[key[4:]] = value

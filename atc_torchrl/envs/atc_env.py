@@ -60,7 +60,8 @@ class ATCEnv(EpisodeResets, EnvBase):
         self.episodes_started = 0  # with the env seed, names an episode to replay (failure messages)
         # Every aircraft flies at >= the envelope's minimum speed, so an episode ends within this many steps.
         longest = float(self.sectors.length.max())
-        self.max_steps = math.ceil(self.gap_max / (lo if self.traffic else 1.0)) * cfg.aircraft + math.ceil(longest * 3600 / self.dynamics.tas_min / cfg.step_s) + 2
+        longest_gap = self.gap_max if self.traffic is None else math.ceil(self.gap_max / lo)  # the sparsest episode's
+        self.max_steps = longest_gap * cfg.aircraft + math.ceil(longest * 3600 / self.dynamics.tas_min / cfg.step_s) + 2
         self._make_specs()
         self.state = self._empty_state()
         self._obs = None  # the last observation, returned by resets that touch no episode

@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import atc_torchrl
 from atc_torchrl.experiments.budgets import Options
 from atc_torchrl.experiments.pool import Outcome, execute
 from atc_torchrl.experiments.report import write_json
@@ -27,7 +26,6 @@ from atc_torchrl.training.trainer import Hook
 
 log = logging.getLogger("atc_torchrl")
 
-CONF = Path(atc_torchrl.__file__).resolve().parents[1] / "conf"  # the repository's Hydra configs (train.py's)
 PROGRESS_S = 60.0  # seconds between a running job's progress lines
 SLOW_VARIANTS = ("d2mav", "d2mav_time")  # run last (run_jobs)
 
@@ -150,10 +148,7 @@ def _train(job: Job, out: str, threads: int = 1) -> Outcome:
     """Run one job (in this process or a worker): compose conf/ with its overrides, train, write result.json.
     `threads`: its torch threads, in place of the job's threads=1 (a speed, not a setting of the run: the job's
     identity keeps threads=1, so a run resumed with another count is the same job)."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    from atc_torchrl.commands.app import compose_error
+    from atc_torchrl.commands.app import CONF, compose_config, compose_error
     from atc_torchrl.config import to_train_config
     from atc_torchrl.errors import ConfigError
     from atc_torchrl.training.trainer import train
@@ -167,14 +162,10 @@ def _train(job: Job, out: str, threads: int = 1) -> Outcome:
         return Outcome(job.name, False, f"error: {d} is done at {done['episodes']:,} episodes and its training "
                        "state (checkpoints/last.pt) is not kept: put it back to extend the job (docs/experiments.md), "
                        "or delete the folder to train it anew")
-    GlobalHydra.instance().clear()
     try:
-        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-            cfg = compose("config", overrides=overrides)
+        cfg = compose_config(overrides, "config", CONF)
     except Exception as exc:  # Hydra's override errors
         return Outcome(job.name, False, f"bad overrides: {compose_error(exc)}")
-    finally:
-        GlobalHydra.instance().clear()
     log.info("job %s: %s (%d torch thread%s)", job.name, f"resumed from {last}" if last.is_file() else "started",
              threads, "s" * (threads > 1))
     try:
