@@ -219,7 +219,7 @@ def test_sector_set_case_d_global_indexing():
 
 
 def test_case_names_and_loading():
-    assert case_names() == ["A", "B", "C", "D"]
+    assert case_names() == ["A", "B", "C", "D", "generated"]  # generated: the procedural pool (issue 27)
     assert load_sector("b").name == "B" and load_sector("B").num_routes == 3
     assert len(resolve_case("A")) == 1
     sec = load_sector("A")

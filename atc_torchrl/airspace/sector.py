@@ -1,4 +1,5 @@
-"""Sector = named routes (lat/lon polylines) projected once into a local AEQD frame, with their crossings.
+"""Sector = named routes (lat/lon polylines) projected once into a local AEQD frame, with their crossings,
+the stretches they share and their arrival streams.
 
 Sector files are YAML (see cases/A.yaml):
 
@@ -10,44 +11,30 @@ Sector files are YAML (see cases/A.yaml):
       - {name: R0, waypoints: [[lat, lon], [lat, lon], ...]}   # >= 2 points, degrees; name default R<i>
 
 Routes are flown as straight lines between waypoints in the local frame (x east, y north, nm), so lengths and
-crossings are computed there. Collinear overlapping segments (two routes sharing a stretch) have no single
-crossing point and are not reported as crossings; loading warns (SectorWarning) about routes that are
-identical or run nearly collinear, closer than the separation minimum, over a stretch.
+crossings are computed there. Routes that give the same consecutive waypoints share that stretch (a merge, or a
+diverge where they also share their first waypoint: one arrival stream); see topology.py. Other collinear
+overlaps have no single crossing point and are not reported as crossings; loading warns (SectorWarning) about
+routes that are identical or run nearly collinear, closer than the separation minimum, over a stretch.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
-import os
-import warnings
-from dataclasses import dataclass
-from importlib import resources
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from atc_torchrl.errors import ConfigError
 
 from . import geo
+from .topology import (SectorWarning, Shared, find_shared, find_streams, outside_shared, polyline_crossings,
+                       warn_overlaps)
 
-_BUILTIN = ("A", "B", "C")
-_MIXED = {"D": _BUILTIN}  # case D: one of A, B, C drawn uniformly per episode (done by the simulator)
+__all__ = ["Crossing", "Sector", "SectorWarning", "Shared"]
 _TOP_KEYS = ("name", "description", "flight_level", "center", "routes")
 _ROUTE_KEYS = ("name", "waypoints")
-_EPS_T = 1e-9  # tolerance on segment parameters, so a crossing exactly at a vertex is not lost
-_DEDUP_NM = 1e-6  # ... and the same vertex crossing found on two adjacent segments is kept once
-# Two legs overlap where they are within _OVERLAP_DEG of parallel (either way) and closer than _OVERLAP_NM:
-# there a crossing point is no single place (0.1 nm of lateral offset moves it > 1 nm along the routes)
-# and aircraft on the two legs side by side are already in loss of separation (the 3 nm minimum).
-_OVERLAP_NM = 3.0
-_OVERLAP_DEG = 5.0
-_OVERLAP_MIN_NM = 1.0  # shorter shared stretches are not reported
-
-
-class SectorWarning(UserWarning):
-    """A sector file that loads but is probably not what its author meant (e.g. two overlapping routes)."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +66,12 @@ class Sector:
     description: str = ""
     flight_level: float = 250.0
     source: str = "<dict>"
+    shared: list[Shared] = field(default_factory=list)  # exactly shared same-way stretches, one per route pair
+    streams: list[list[int]] = field(default_factory=list)  # arrival streams (routes sharing their start)
+
+    def __post_init__(self):
+        if not self.streams:  # a Sector built by hand: every route its own stream
+            object.__setattr__(self, "streams", [[r] for r in range(self.num_routes)])
 
     @classmethod
     def from_dict(cls, d, source: str = "<dict>") -> "Sector":
@@ -89,6 +82,25 @@ class Sector:
         lo, hi = min(a, b), max(a, b)
         found = [c for c in self.crossings if (c.route_a, c.route_b) == (lo, hi)]
         return sorted(found, key=lambda c: c.s_a if a == lo else c.s_b)
+
+    def summary(self) -> str:
+        """A few lines: routes and lengths, crossings and angles, shared stretches, arrival streams."""
+        n = self.route_names
+        lines = [f"{self.name}: {self.num_routes} routes, {len(self.crossings)} crossings, {len(self.shared)} "
+                 f"shared stretches, {len(self.streams)} arrival streams {[[n[r] for r in st] for st in self.streams]}"]
+        lines += [f"  {name}: {ln:.1f} nm, {len(xy) - 1} legs" for name, ln, xy in
+                  zip(n, self.route_length, self.waypoints_xy)]
+        lines += [f"  crossing {n[c.route_a]} x {n[c.route_b]}: {c.angle_deg:.0f} deg at {c.s_a:.1f} / {c.s_b:.1f} nm"
+                  for c in self.crossings]
+        lines += [f"  {'diverge' if sh.a0 == sh.b0 == 0 else 'merge'} {n[sh.route_a]} + {n[sh.route_b]}: "
+                  f"{sh.length:.1f} nm shared ({sh.a0:.1f}-{sh.a1:.1f} / {sh.b0:.1f}-{sh.b1:.1f} nm)"
+                  for sh in self.shared]
+        return "\n".join(lines)
+
+    def shared_between(self, a: int, b: int) -> Shared | None:
+        """The stretch routes a and b share (route_a < route_b as stored), or None."""
+        lo, hi = min(a, b), max(a, b)
+        return next((sh for sh in self.shared if (sh.route_a, sh.route_b) == (lo, hi)), None)
 
 
 # ---------------------------------------------------------------- validation
@@ -187,11 +199,14 @@ def _build(d, source):
         xys.append(xy)
         cums.append(np.concatenate([[0.0], np.cumsum(seg)]))
 
-    _warn_overlaps(source, names, lls, xys, cums)
+    shared, shared_legs = find_shared(source, names, lls, cums)
+    warn_overlaps(source, names, lls, xys, cums, shared_legs)
+    by_pair = {(sh.route_a, sh.route_b): sh for sh in shared}
     crossings = []
     for a in range(len(xys)):
         for b in range(a + 1, len(xys)):
-            for s_a, s_b, x, y, ang in _polyline_crossings(xys[a], cums[a], xys[b], cums[b]):
+            found = outside_shared(polyline_crossings(xys[a], cums[a], xys[b], cums[b]), by_pair.get((a, b)))
+            for s_a, s_b, x, y, ang in found:
                 lat, lon = geo.aeqd_inverse(x, y, center)
                 crossings.append(Crossing(a, b, s_a, s_b, x, y, float(lat), float(lon), ang))
 
@@ -201,152 +216,5 @@ def _build(d, source):
     length.setflags(write=False)
     return Sector(name=name, route_names=names, num_routes=len(names), center=center,
                   waypoints_latlon=lls, waypoints_xy=xys, cum_dist=cums, route_length=length,
-                  crossings=crossings, description=desc, flight_level=float(fl), source=source)
-
-
-def _cross2(u, v):
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-
-def _polyline_crossings(pa, cum_a, pb, cum_b):
-    """Every segment-segment intersection of polylines pa, pb: [(s_a, s_b, x, y, angle_deg)] sorted by s_a."""
-    r, w = pa[1:] - pa[:-1], pb[1:] - pb[:-1]  # [Na, 2], [Nb, 2]
-    qp = pb[None, :-1] - pa[:-1, None]  # [Na, Nb, 2]
-    den = _cross2(r[:, None], w[None])
-    par = np.abs(den) <= 1e-12 * np.linalg.norm(r, axis=1)[:, None] * np.linalg.norm(w, axis=1)[None]
-    den = np.where(par, 1.0, den)
-    t, u = _cross2(qp, w[None]) / den, _cross2(qp, r[:, None]) / den
-    ok = ~par & (t >= -_EPS_T) & (t <= 1 + _EPS_T) & (u >= -_EPS_T) & (u <= 1 + _EPS_T)
-    out = []
-    for i, j in zip(*np.nonzero(ok)):
-        ti, uj = float(np.clip(t[i, j], 0, 1)), float(np.clip(u[i, j], 0, 1))
-        s_a = cum_a[i] + ti * (cum_a[i + 1] - cum_a[i])
-        s_b = cum_b[j] + uj * (cum_b[j + 1] - cum_b[j])
-        if any(abs(s_a - o[0]) < _DEDUP_NM and abs(s_b - o[1]) < _DEDUP_NM for o in out):
-            continue
-        x, y = pa[i] + ti * r[i]
-        ang = math.degrees(math.atan2(abs(_cross2(r[i], w[j])), float(r[i] @ w[j])))
-        out.append((float(s_a), float(s_b), float(x), float(y), ang))
-    return sorted(out)
-
-
-def _linear_range(f0, f1, lo, hi):
-    """Elementwise [u_lo, u_hi] of the u where lo <= f0 + u (f1 - f0) <= hi (empty: u_lo >= u_hi)."""
-    df = f1 - f0
-    flat = np.abs(df) < 1e-12
-    u1, u2 = (lo - f0) / np.where(flat, 1.0, df), (hi - f0) / np.where(flat, 1.0, df)
-    inside = (f0 >= lo) & (f0 <= hi)
-    return (np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(u1, u2)),
-            np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(u1, u2)))
-
-
-def _polyline_overlaps(pa, cum_a, pb, cum_b):
-    """Stretches where a leg of pb runs within _OVERLAP_NM of a leg of pa and within _OVERLAP_DEG of parallel.
-
-    Returns [(s_b0, s_b1, s_a0, s_a1, same_way)], one per overlapping leg pair: distances along each route
-    from its start, nm (s_a0 > s_a1 where the routes run opposite ways).
-    """
-    la, lb = np.diff(cum_a), np.diff(cum_b)  # [Na], [Nb] leg lengths, nm
-    ra = (pa[1:] - pa[:-1]) / la[:, None]  # unit directions of pa's legs, and their left normals
-    na = np.stack([-ra[:, 1], ra[:, 0]], axis=-1)
-    cos = ra @ ((pb[1:] - pb[:-1]) / lb[:, None]).T  # [Na, Nb]
-    q0, q1 = pb[None, :-1] - pa[:-1, None], pb[None, 1:] - pa[:-1, None]  # pb's leg ends from pa's leg start
-    # [Na, Nb] each: pb's leg ends in the frame of pa's leg (along it from its start, and to its left), nm
-    along0, along1 = np.einsum("ijk,ik->ij", q0, ra), np.einsum("ijk,ik->ij", q1, ra)
-    side0, side1 = np.einsum("ijk,ik->ij", q0, na), np.einsum("ijk,ik->ij", q1, na)
-    # u in [0, 1] along pb's leg: its point must project inside pa's leg and lie within the lateral band
-    a_lo, a_hi = _linear_range(along0, along1, 0.0, la[:, None])
-    h_lo, h_hi = _linear_range(side0, side1, -_OVERLAP_NM, _OVERLAP_NM)
-    u_lo, u_hi = np.maximum(np.maximum(a_lo, h_lo), 0.0), np.minimum(np.minimum(a_hi, h_hi), 1.0)
-    ok = (np.abs(cos) >= math.cos(math.radians(_OVERLAP_DEG))) & (u_hi > u_lo)
-    out = []
-    for i, j in zip(*np.nonzero(ok)):
-        u = np.array([u_lo[i, j], u_hi[i, j]])
-        s_a = cum_a[i] + np.clip(along0[i, j] + u * (along1[i, j] - along0[i, j]), 0.0, la[i])
-        s_b = cum_b[j] + u * lb[j]
-        out.append((float(s_b[0]), float(s_b[1]), float(s_a[0]), float(s_a[1]), bool(cos[i, j] > 0)))
-    return out
-
-
-def _warn_overlaps(source, names, lls, xys, cums):
-    """SectorWarning for each pair of routes that are identical or share a stretch (see _OVERLAP_NM)."""
-    fix = (f"merge them into one route, or separate them (at least {_OVERLAP_NM:g} nm apart, or crossing at more "
-           f"than {_OVERLAP_DEG:g} deg)")
-    for a in range(len(xys)):
-        for b in range(a + 1, len(xys)):
-            pair = f"sector {source}: routes {names[a]!r} and {names[b]!r}"
-            same, reverse = np.array_equal(lls[a], lls[b]), np.array_equal(lls[a], lls[b][::-1])
-            if same or reverse:
-                how = "identical" if same else "the same path flown the other way"
-                warnings.warn(f"{pair} are {how}: crossings between them are ill-defined; {fix}",
-                              SectorWarning, stacklevel=4)  # 4: the caller of load_sector / Sector.from_dict
-                continue
-            found = sorted(_polyline_overlaps(xys[a], cums[a], xys[b], cums[b]))
-            if not found:
-                continue
-            shared, end = 0.0, -math.inf  # merged length along route b (adjacent legs may cover one stretch twice)
-            for b0, b1, *_ in found:
-                shared += max(0.0, b1 - max(b0, end))
-                end = max(end, b1)
-            if shared < _OVERLAP_MIN_NM:
-                continue
-            s_a = [s for f in found for s in f[2:4]]
-            ways = {f[4] for f in found}
-            way = "both ways" if len(ways) == 2 else "the same way" if True in ways else "opposite ways"
-            warnings.warn(
-                f"{pair} overlap for {shared:.1f} nm ({names[a]} from {min(s_a):.1f} to {max(s_a):.1f} nm and "
-                f"{names[b]} from {found[0][0]:.1f} to {end:.1f} nm from their starts, flown {way}): nearly collinear, "
-                f"within {_OVERLAP_DEG:g} deg and {_OVERLAP_NM:g} nm of each other, so their crossings are "
-                f"ill-defined; {fix}", SectorWarning, stacklevel=4)
-
-
-# ---------------------------------------------------------------- loading
-
-
-def case_names() -> list[str]:
-    return [*_BUILTIN, *_MIXED]
-
-
-def _read_yaml(text, source):
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(e, "problem", None) or type(e).__name__
-        _fail(source, "file", f"not valid YAML{where}: {problem}")
-
-
-def load_sector(name_or_path) -> Sector:
-    """A built-in case ("A", "B", "C", any case) or a path to a YAML sector file."""
-    if not isinstance(name_or_path, (str, os.PathLike)):
-        raise ConfigError(f"sector: got {name_or_path!r}; give a case name ({', '.join(_BUILTIN)}) or a YAML path")
-    text = os.fspath(name_or_path)
-    key = text.strip().upper()
-    if isinstance(name_or_path, str) and key in _BUILTIN:
-        res = resources.files(__package__).joinpath("cases").joinpath(f"{key}.yaml")
-        return _build(_read_yaml(res.read_text(encoding="utf-8"), f"case {key}"), f"case {key}")
-    if isinstance(name_or_path, str) and key in _MIXED:
-        raise ConfigError(f"sector: case {key!r} is a per-episode mix of {', '.join(_MIXED[key])}, not one "
-                          f"sector; use resolve_case({key!r})")
-    path = Path(text).expanduser()
-    looks_like_path = path.suffix.lower() in (".yaml", ".yml") or os.sep in text or "/" in text
-    if not path.exists():
-        if looks_like_path or not isinstance(name_or_path, str):
-            raise ConfigError(f"sector file {text}: file not found")
-        raise ConfigError(f"sector: unknown case {text!r}; available cases: {', '.join(case_names())}, "
-                          "or give a path to a YAML sector file")
-    if not path.is_file():
-        raise ConfigError(f"sector file {text}: is not a file; give a path to a YAML sector file")
-    try:
-        content = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"sector file {text}: cannot be read ({e})") from None
-    return _build(_read_yaml(content, str(path)), str(path))
-
-
-def resolve_case(name_or_path) -> list[Sector]:
-    """The sectors an environment may draw from: [A, B, C] for case D, else the one sector."""
-    if isinstance(name_or_path, str) and name_or_path.strip().upper() in _MIXED:
-        return [load_sector(n) for n in _MIXED[name_or_path.strip().upper()]]
-    return [load_sector(name_or_path)]
+                  crossings=crossings, description=desc, flight_level=float(fl), source=source,
+                  shared=shared, streams=find_streams(lls))

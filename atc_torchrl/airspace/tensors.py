@@ -3,6 +3,10 @@
 Routes of all sectors are concatenated (sector s owns global routes route_offset[s] .. + num_routes[s]).
 Each sector keeps its own AEQD frame: episodes of different sectors never interact, so their routes
 never cross here and no common frame is needed.
+
+Shared stretches (merges, diverges) per ordered pair (a, b) of global routes: route a flies it for s_a in
+[trail_a0, trail_a1], route b at s_a + trail_off (no stretch: -1, -1, 0). Arrival streams per sector:
+stream_routes [S, Smax, Bmax] local route indices of each stream's branches (-1 padding).
 """
 
 from __future__ import annotations
@@ -12,7 +16,8 @@ import torch
 from .sector import Sector
 
 _TENSORS = ("route_offset", "num_routes", "route_sector", "route_local", "num_points",
-            "wp", "cum", "length", "seg_dir", "cross_s_self", "cross_s_other", "cross_count")
+            "wp", "cum", "length", "seg_dir", "cross_s_self", "cross_s_other", "cross_count",
+            "trail_a0", "trail_a1", "trail_off", "num_streams", "stream_routes", "stream_branches")
 
 
 class SectorSet:
@@ -61,9 +66,34 @@ class SectorSet:
             self.cross_count[a, b] = len(lst)
             self.cross_s_self[a, b, : len(lst)] = torch.tensor([p[0] for p in lst])
             self.cross_s_other[a, b, : len(lst)] = torch.tensor([p[1] for p in lst])
+        self._shared_and_streams(sectors, G)
         self.device = torch.device("cpu")
         if torch.device(device) != self.device:
             self._move(device)
+
+    def _shared_and_streams(self, sectors, G):
+        # (a, b) and (b, a) from one stretch, in float64: a0' = a0 + off, a1' = a1 + off, off' = -off exactly
+        a0, a1, off = torch.full((G, G), -1.0, dtype=torch.float64), torch.full((G, G), -1.0, dtype=torch.float64), \
+            torch.zeros((G, G), dtype=torch.float64)
+        for s, sec in enumerate(sectors):
+            o = int(self.route_offset[s])
+            for sh in sec.shared:
+                a, b, d = o + sh.route_a, o + sh.route_b, sh.b0 - sh.a0
+                a0[a, b], a1[a, b], off[a, b] = sh.a0, sh.a1, d
+                a0[b, a], a1[b, a], off[b, a] = sh.a0 + d, sh.a1 + d, -d
+        self.trail_a0, self.trail_a1, self.trail_off = a0.float(), a1.float(), off.float()
+        self.has_shared = bool((a1 >= 0).any())  # any shared stretch in the set (a host bool: no read in a graph)
+        streams = [sec.streams for sec in sectors]
+        S, smax = len(sectors), max(len(st) for st in streams)
+        bmax = max(len(br) for st in streams for br in st)
+        self.num_streams = torch.tensor([len(st) for st in streams], dtype=torch.long)
+        self.stream_routes = torch.full((S, smax, bmax), -1, dtype=torch.long)
+        self.stream_branches = torch.zeros((S, smax), dtype=torch.long)
+        for s, st in enumerate(streams):
+            for k, br in enumerate(st):
+                self.stream_routes[s, k, : len(br)] = torch.tensor(br)
+                self.stream_branches[s, k] = len(br)
+        self.has_diverge = bmax > 1  # any stream with more than one branch in the set
 
     def _move(self, device):
         for k in _TENSORS:
