@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -34,6 +35,9 @@ from atc_torchrl.envs.separation import FAR, closest_approach
 from atc_torchrl.errors import ConfigError
 from atc_torchrl.sim import bluesky as bsmod
 from atc_torchrl.errors import SimulatorError
+from atc_torchrl.evaluation.evaluate import evaluate_policy
+from atc_torchrl.models.baselines import ConstantPolicy
+from atc_torchrl.sim.base import DECELERATE, HOLD
 
 POS_TOL_NM, SPEED_TOL_KT = 0.1, 0.2
 
@@ -364,3 +368,32 @@ def test_a_stopped_bluesky_evaluation_resumes_with_the_same_episodes(tmp_path, m
     resumed = run(tmp_path / "stopped.pt")
     for k in ("score", "los_pairs", "speed_changes", "steps", "bluesky_los_pairs", "actions", "agent_steps"):
         assert resumed[k] == full[k], k
+
+
+# ----- BlueSky's own speed changes (MVP's), counted as the env counts advisories (tests/test_metrics.py: the rest)
+CROSS_TWO = dict(case=str(Path(__file__).parent / "data" / "cross.yaml"), aircraft=2, compile=False)
+
+
+def test_bluesky_counts_commanded_speed_changes_as_the_env_counts_advisories():
+    """Resolution off: decelerate, hold, decelerate for aircraft 0 is 2 speed changes and 2 manoeuvres in
+    BlueSky's commanded speeds as in the env's advisories; aircraft 1 holds (none)."""
+    env = make_env(**CROSS_TWO, simulator="bluesky")
+    env.reset()
+    for a0 in (DECELERATE, HOLD, DECELERATE):
+        td = env.step(TensorDict({"agents": TensorDict({"action": torch.tensor([[a0, HOLD]])}, [1, 2])}, [1]))
+    stats = td.get(("next", "stats"))
+    assert int(stats["speed_changes"]) == 2
+    assert int(stats["bluesky_speed_changes"]) == 2 and int(stats["bluesky_speed_manoeuvres"]) == 2
+    assert int(stats["tas_change_dkt"]) > 0
+
+
+def test_mvp_speed_changes_are_read_off_bluesky():
+    """policy=mvp's advisories are all hold; its speed changes are BlueSky's (MVP resolves the crossing by
+    speed), reported in the same keys, with manoeuvres no more than changes."""
+    cfg = dict(CROSS_TWO, simulator="bluesky", bluesky={"resolution": "mvp_speed"})
+    s, raw = evaluate_policy(ConstantPolicy(HOLD), cfg, episodes=1, num_envs=1, seed=0, progress=False)
+    assert raw["speed_changes"] == [0] and raw["bluesky_speed_changes"][0] > 0
+    assert s["speed_changes_from"] == "bluesky commanded speeds"
+    assert s["speed_changes_per_aircraft"] == raw["bluesky_speed_changes"][0] / 2
+    assert 0 < s["speed_manoeuvres_per_aircraft"] <= s["speed_changes_per_aircraft"]
+    assert s["speed_manoeuvres_per_aircraft"] == raw["bluesky_speed_manoeuvres"][0] / 2

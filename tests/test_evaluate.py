@@ -17,6 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from atc_torchrl import make_env
 from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
 from atc_torchrl.commands.evaluate import main
+from atc_torchrl.evaluation.metrics import KEYS
 from atc_torchrl.evaluation.rollout import LogitsPolicy
 from atc_torchrl.utils.seeding import derive_seed
 
@@ -24,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["env.arrival_min_s=36", "env.arrival_max_s=60"]  # short episodes (~90 steps with 4 aircraft)
 FIELDS = {"policy", "case", "aircraft", "episodes", "modes", "seed", "eval_seed", "simulator", "out"}
 SUMMARY = {"episodes", "eval_seed", "score_mean", "score_std", "score_median", "los_aircraft_per_episode",
-           "los_pairs_per_episode", "action_fraction", "action_counts", "speed_changes_per_aircraft", "agent_steps"}
+           "los_pairs_per_episode", "action_fraction", "action_counts", "speed_changes_per_aircraft", "agent_steps",
+           *KEYS}
 
 
 def _run(argv, capsys) -> tuple[int, dict | None, str]:
@@ -343,7 +345,9 @@ def test_a_mix_of_sectors_is_summarised_per_sector(tmp_path, capsys):
         assert v["episodes"] == len(mine)
         if mine:
             assert v["score_mean"] == pytest.approx(np.mean(mine), abs=1e-4)
-    assert "score by sector" in err
+    assert "score by sector" not in err and all(f"sector {k}" in err for k, v in per.items() if v["episodes"])
+    for v in per.values():  # every controller metric, per sector too (evaluation/metrics.py)
+        assert set(KEYS) <= set(v)
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "policies").glob("*.pt")), ids=lambda p: p.name)

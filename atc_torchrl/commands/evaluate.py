@@ -42,6 +42,7 @@ from atc_torchrl.commands.policy_source import env_config, load_source
 from atc_torchrl.config import require_device, typed
 from atc_torchrl.envs.config import EnvConfig
 from atc_torchrl.errors import WriteError
+from atc_torchrl.sim.capacity import capacity_lines
 from atc_torchrl.sim.scenario import per_hour, traffic_range
 
 log = logging.getLogger("atc_torchrl")
@@ -49,6 +50,14 @@ CONFIG_DIR = CONF / "commands"  # evaluate.yaml: the schema plus Hydra's setting
 INTERRUPTED = ("rerun the same command to go on (an evaluation of one episode at a time, BlueSky's, resumes "
                "after its last finished episode)")
 
+
+
+def _capacity(lines: list) -> str:
+    """Demand over capacity in a line: the first place, and how many more (the JSON lists them all)."""
+    if not lines:
+        return "within capacity (routes, merges and crossings)"
+    more = f" (and {len(lines) - 1} more places: result.json 'capacity')" if len(lines) > 1 else ""
+    return f"OVER: {lines[0]}{more}"
 
 
 def _traffic(r) -> str:
@@ -104,6 +113,7 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict:
     lo, hi = traffic_range(env.traffic)
     traffic = {"traffic": env.traffic, "arrivals_per_hour_per_route": [
         round(per_hour(env.arrival_min_s, env.arrival_max_s, x), 2) for x in (lo, hi)]}
+    traffic["capacity"] = capacity_lines(env)  # demand over what routes, merges and crossings pass (sim/capacity.py)
     result = {**what, "case": env.case, "aircraft": env.aircraft, **traffic, "seed": seed, "modes": modes,
               "episodes": first["episodes"], "eval_seed": first["eval_seed"], "simulator": first["simulator"],
               **summaries, "out": str(out)}
@@ -169,25 +179,27 @@ def print_table(r: dict):
         ("policy", [r["checkpoint"] or r["policy"]]),
         ("setting", [f"case {r['case']}, {r['aircraft']} aircraft, {r['episodes']} episodes{same}, seed {r['seed']}, "
                      f"{r['simulator']} simulator, traffic {_traffic(r)}"]),
+        ("capacity", [_capacity(r.get("capacity", []))]),
         *([("", modes)] if modes != ["scripted"] else []),
         ("score", each(lambda x: f"{x['score_mean']:.3f} +- {x['score_std']:.3f}")),
         ("score median", each(lambda x: f"{x['score_median']:g}")),
-        *([("score by sector", each(lambda x: ", ".join(
-            f"{k} {v['score_mean']:.2f} ({v['episodes']})" for k, v in x["per_sector"].items() if v["episodes"])))]
-          if "per_sector" in s[0] else []),
-        ("goal, no LOS", each(lambda x: f"{100 * x['score_fraction']:.1f}% of aircraft")),
+        *_sector_rows(s, each),
+        ("safe", each(lambda x: f"{_num(x['safe_pct'], '.1f')}% of aircraft (goal reached, no LOS)")),
         ("LOS / episode", each(lambda x: f"{x['los_aircraft_per_episode']:.3f} aircraft, "
                                          f"{x['los_pairs_per_episode']:.3f} pairs")),
+        ("LOS / 100 aircraft", each(lambda x: _num(x["los_per_100_aircraft"], ".2f"))),
         *([("BlueSky CD", each(lambda x: f"{x['bluesky_cd_los_aircraft_per_episode']:.3f} aircraft, "
                                          f"{x['bluesky_cd_los_pairs_per_episode']:.3f} pairs"))]
           if "bluesky_cd_los_pairs_per_episode" in s[0] else []),
         ("actions d/h/a", each(lambda x: "/".join(f"{100 * x['action_fraction'][a]:.1f}"
                                                  for a in ("decelerate", "hold", "accelerate")) + " %")),
         ("speed changes", each(lambda x: f"{x['speed_changes_per_aircraft']:.3f} per aircraft, "
-                                         f"{x['speed_changes_per_episode']:.2f} per episode")),
+                                         f"{x['speed_changes_per_episode']:.2f} per episode" + _source(x))),
         ("manoeuvres", each(lambda x: "not counted (resumed from an older partial evaluation)"
                             if x["speed_manoeuvres_per_aircraft"] is None
                             else f"{x['speed_manoeuvres_per_aircraft']:.3f} per aircraft (runs of one advisory)")),
+        ("delay", each(lambda x: f"{_num(x['delay_s_per_aircraft'], '+.1f')} s per aircraft (against its entry speed)")),
+        ("work proxy", each(lambda x: f"{_num(x['work_proxy_per_aircraft'], '.1f')} kt of |TAS change| per aircraft")),
         ("run", each(lambda x: f"{x['agent_steps']} agent-steps, {x['wall_s']:.1f} s")),
         ("out", [r["out"]]),
     ]
@@ -199,6 +211,37 @@ def print_table(r: dict):
              for k, vals in rows]
     sys.stderr.write("\r" + "\n".join(line.rstrip() for line in lines) + "\n")  # \r: after tqdm
     sys.stderr.flush()
+
+
+SECTOR_ROWS = 8  # a mix of more sectors prints one summary line (result.json's per_sector holds them all)
+
+
+def _num(v, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def _source(x) -> str:
+    return " (BlueSky's commanded speeds)" if x.get("speed_changes_from", "advisories") != "advisories" else ""
+
+
+def _sector_rows(s: list, each) -> list:
+    """A row per sector of a mix (up to SECTOR_ROWS sectors), else one line of the spread over sectors."""
+    if "per_sector" not in s[0]:
+        return []
+    names = [k for k, v in s[0]["per_sector"].items() if v["episodes"]]
+    if len(names) > SECTOR_ROWS:
+        def spread(x):
+            scores = [v["score_mean"] for v in x["per_sector"].values() if v["episodes"]]
+            safe = [v["safe_pct"] for v in x["per_sector"].values() if v["episodes"]]
+            return (f"{len(scores)} sectors: score {min(scores):.2f}-{max(scores):.2f}, safe "
+                    f"{min(safe):.1f}-{max(safe):.1f}% (each: per_sector in result.json)")
+        return [("by sector", each(spread))]
+
+    def line(v):
+        return (f"score {v['score_mean']:.2f} ({v['episodes']} ep.), safe {_num(v['safe_pct'], '.1f')}%, "
+                f"LOS/100 {_num(v['los_per_100_aircraft'], '.1f')}, man. "
+                f"{_num(v['speed_manoeuvres_per_aircraft'], '.2f')}, delay {_num(v['delay_s_per_aircraft'], '+.1f')} s")
+    return [(f"sector {k}", each(lambda x, k=k: line(x["per_sector"][k]))) for k in names]
 
 
 # ----- entry points ----------------------------------------------------------------------------------------

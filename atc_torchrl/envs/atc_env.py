@@ -29,7 +29,8 @@ from atc_torchrl.envs.simulators import make_simulator
 from atc_torchrl.errors import ConfigError, Interrupted, SimulatorError, report_failure
 from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import make_dynamics
-from atc_torchrl.sim.scenario import arrival_gap_steps, check_route_capacity, traffic_range
+from atc_torchrl.sim.capacity import report_capacity
+from atc_torchrl.sim.scenario import arrival_gap_steps, traffic_range
 from atc_torchrl.utils.memory import retain_freed_memory
 
 # Compiled steps of this many episodes and more keep freed memory in the heap (retain_freed_memory): their
@@ -55,7 +56,8 @@ class ATCEnv(EpisodeResets, EnvBase):
         self.traffic = None if lo == hi else (lo, hi)
         scale = lo if lo == hi else 1.0
         self.gap_min, self.gap_max = arrival_gap_steps(cfg.arrival_min_s / scale, cfg.arrival_max_s / scale, cfg.step_s)
-        check_route_capacity(cfg, hi, self.dynamics.tas_init)
+        # demand over what the routes, merges and crossings pass, one TrafficWarning a line (sim/capacity.py)
+        self.capacity_report = report_capacity(self.sectors, cfg, hi, self.dynamics.tas_init)
         self.num_envs, self.m, self.k = num_envs, cfg.aircraft, cfg.max_intruders
         self.episodes_started = 0  # with the env seed, names an episode to replay (failure messages)
         # Every aircraft flies at >= the envelope's minimum speed, so an episode ends within this many steps.
@@ -81,6 +83,7 @@ class ATCEnv(EpisodeResets, EnvBase):
         # A new episode starts with one aircraft per route: its first observation fits a compacted width
         # known now (the sync-free reset observes fresh episodes at it, not at M).
         self._routes_max = int(self.sectors.num_routes.max())
+        self._streams_max = int(self.sectors.num_streams.max())  # arrival streams (resets.py _draw_traffic)
         self._fresh_width = next((w for w in WIDTHS if self._routes_max <= w < self.m), self.m)
         # auto: compiling pays off for batches (>= 16 episodes in this process), not for one episode.
         compile_ = self.sim.compilable and (cfg.compile is True or (cfg.compile == "auto" and num_envs >= 16))
@@ -128,6 +131,9 @@ class ATCEnv(EpisodeResets, EnvBase):
         state = TensorDict(saved["state"], batch_size=self.batch_size, device=self.device)
         obs = TensorDict(saved["obs"], device=self.device).auto_batch_size_(batch_dims=2)
         want = self._empty_state()
+        for k in layout.METRIC_STATE:  # a state saved before the metric accumulators: they start at zero
+            if k not in state.keys():
+                state.set(k, want[k])
         bad = [k for k in want.keys() if k not in state.keys() or state[k].shape != want[k].shape]
         if bad or obs.get(("agents", "intruders")).shape != self.observation_spec["agents", "intruders"].shape:
             raise ConfigError(
@@ -204,7 +210,8 @@ class ATCEnv(EpisodeResets, EnvBase):
         active = st["entered"] & ~st["left"]
         activef = active.to(torch.float32)
         flown = self.sim.advance(st, action, active)
-        new, extra = P.step(self.sectors, self.cfg, self.max_steps, st, action, active, activef, flown, w)
+        new, extra = P.step(self.sectors, self.cfg, self.max_steps, st, action, active, activef, flown, w,
+                            self.dynamics.tas_init, getattr(self.sim, "closest_nm", None))  # BlueSky's 1 s LOS check
         return flags_out(new), flags_out(extra)
 
     def precompile(self) -> float:

@@ -9,9 +9,14 @@ from torchrl.data import Categorical, Composite, Unbounded
 from atc_torchrl.envs import features as F
 
 STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps",
-             "sector")  # sector: the episode's sector, an index into the case's (case D: 0 A, 1 B, 2 C)
+             "sector", "departed", "delay_ds", "tas_change_dkt")
+# sector: the episode's sector, an index into the case's (case D: 0 A, 1 B, 2 C). The controller's metrics
+# (docs/evaluation.md), whole units of 0.1 so that every stat stays int64: departed = aircraft that left
+# (goal or removed); delay_ds = the sum over them of (time flown - distance flown at the entry speed), each
+# rounded to 0.1 s; tas_change_dkt = the sum of |TAS change| of every aircraft-step, in 0.1 kt (a work proxy).
 STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entered", "left", "los", "success",
-              "los_pairs", "speed_changes", "intruder_overflow")
+              "los_pairs", "speed_changes", "intruder_overflow", "delay_ds", "tas_change")
+METRIC_STATE = ("delay_ds", "tas_change")  # accumulators a state saved before them lacks (zero on load)
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
 _new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
 
@@ -79,6 +84,8 @@ def empty_state(e: int, m: int, dev) -> TensorDict:
         los_pairs=z(torch.float32, m, m),  # 1.0: distinct pair (i < j) came under the minimum (float: fast)
         speed_changes=z(torch.long),
         intruder_overflow=z(torch.long),
+        delay_ds=z(torch.long),  # sum of the departed aircraft's delays, 0.1 s each (rounded per aircraft)
+        tas_change=z(torch.float32),  # sum of |TAS change| over the active aircraft's steps (kt)
         batch_size=[e],
         device=dev,
     )

@@ -13,7 +13,8 @@ from atc_torchrl.envs.separation import FAR, compact, expand_rows, pair_valid
 
 def pair_terms(sectors, route_o, s_o, pos_o, route_i, s_i, pos_i):
     """Distance and intersection distances of ownships o and intruders i (any broadcastable shapes [..., N];
-    positions [..., N, 2]): (dist, own_dx, int_dx, same route, crossing ahead of both).
+    positions [..., N, 2]): (dist, own_dx, int_dx, same route or in trail, crossing ahead of both). In trail:
+    both inside the stretch their routes share (after a merge, before a diverge), seen as on one route.
 
     One formula for the pairwise [E, M, M] tensors (o = row, i = column) and for the [E, M, K] entries of the
     selected intruders, so the features of an intruder are exactly its entry of the pairwise tensors.
@@ -42,10 +43,34 @@ def pair_terms(sectors, route_o, s_o, pos_o, route_i, s_i, pos_i):
         int_dx = s_int.gather(-1, pick).squeeze(-1) - s_i
         crosses = real.any(-1)
     same = route_o == route_i
+    if sectors.has_shared:  # both inside the stretch two routes share: in trail, as on one route (a python
+        # bool: sectors without a stretch, A to D, keep their graphs and values)
+        trail, gap = trail_terms(sectors, pair, s_o, s_i)
+        own_dx = torch.where(same, s_i - s_o, torch.where(trail, gap, torch.where(crosses, own_dx, 0.0)))
+        same = same | trail
+        return dist, own_dx, torch.where(same | ~crosses, 0.0, int_dx), same, has_ahead & ~same
     # Same route: the "intersection" is the intruder itself (signed gap, intruder ahead > 0; see features.py).
     own_dx = torch.where(same, s_i - s_o, torch.where(crosses, own_dx, 0.0))
     int_dx = torch.where(same | ~crosses, 0.0, int_dx)
     return dist, own_dx, int_dx, same, has_ahead & ~same
+
+
+def trail_terms(sectors, pair, s_o, s_i):
+    """Ownship and intruder on the routes of `pair` (route_o * G + route_i) both inside the stretch their
+    routes share (SectorSet.trail_*: route o's s in [a0, a1], route i's in [a0 + off, a1 + off]; none: -1),
+    and the signed gap in the ownship's distance (intruder ahead > 0)."""
+    a0, a1, off = (t.reshape(-1)[pair] for t in (sectors.trail_a0, sectors.trail_a1, sectors.trail_off))
+    trail = (s_o >= a0) & (s_o <= a1) & (s_i >= a0 + off) & (s_i <= a1 + off)
+    return trail, (s_i - off) - s_o
+
+
+def trail_route(sectors, gathered, route_o, s_o, route_i, s_i, own_route):
+    """The gathered intruder features [..., K, 4] with the route column of in-trail intruders (trail_terms)
+    replaced by the ownship's (own_route [...]): a policy sees them as same-route aircraft."""
+    g = sectors.trail_a0.shape[0]
+    trail, _ = trail_terms(sectors, route_o.unsqueeze(-1) * g + route_i, s_o.unsqueeze(-1), s_i)
+    col = torch.where(trail, own_route.unsqueeze(-1), gathered[..., F.INT_ROUTE])
+    return torch.cat([gathered[..., : F.INT_ROUTE], col.unsqueeze(-1)], dim=-1)
 
 
 def pair_geometry(sectors, route, s, pos, active):
@@ -129,6 +154,9 @@ def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, c
     e, m, _ = index.shape
     flat = index.reshape(e, m * k, 1)
     gathered = per_aircraft.gather(1, flat.expand(e, m * k, 4)).view(e, m, k, 4)
+    if sectors.has_shared:
+        gathered = trail_route(sectors, gathered, route, s, route.gather(1, flat.view(e, m * k)).view(e, m, k),
+                               s.gather(1, flat.view(e, m * k)).view(e, m, k), per_aircraft[..., F.INT_ROUTE])
     pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM  # [E, M, M, 3]
     pair = pair.gather(2, index.unsqueeze(-1).expand(e, m, k, 3))
     intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
@@ -153,6 +181,10 @@ def encode_compact(sectors, route, s, v, acc, pos, active, sel, k: int, los_nm: 
     index, maskf = pack(q, dist, k, False)  # [E, w, K]: compacted columns
     slot = cols.gather(1, index.reshape(e, w * k))  # [E, w * K]: the intruders' slots
     gathered = per_aircraft.gather(1, slot.unsqueeze(-1).expand(e, w * k, 4)).view(e, w, k, 4)
+    if sectors.has_shared:
+        own_route = per_aircraft[..., F.INT_ROUTE].gather(1, cols)
+        gathered = trail_route(sectors, gathered, route_c, s_c, route.gather(1, slot).view(e, w, k),
+                               s.gather(1, slot).view(e, w, k), own_route)
     pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM  # [E, w, w, 3]
     pair = pair.gather(2, index.unsqueeze(-1).expand(e, w, k, 3))
     intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)

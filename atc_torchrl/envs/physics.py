@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from atc_torchrl.envs.observation import qualify
-from atc_torchrl.envs.separation import FAR, closest_approach, separation_compact, separation_reward
+from atc_torchrl.envs.separation import FAR, closest_approach, pair_valid, separation_compact, separation_reward
 from atc_torchrl.sim.base import HOLD
 
 
@@ -21,15 +21,21 @@ def traffic(st: dict):
     return active, activef, st["pos"] * activef.unsqueeze(-1)
 
 
-def separation(sectors, cfg, st: dict, s1, p1, active, activef, w: int):
+def separation(sectors, cfg, st: dict, s1, p1, active, activef, w: int, closest=None):
     """LOS detection and pair accounting for the step from st["pos"] to p1 (along-route s1): -> (each
     aircraft's closest distance d_close [E, M], FAR without one; its new LOS [E, M]; the distinct pairs
     that came under the minimum so far [E, M, M], float, i < j).
 
     continuous: every pair's closest approach within the step (over the active aircraft compacted to width
-    w when w < M); instant_relevant (the authors'): the selected intruders at the decision instant only."""
+    w when w < M), or `closest` [E, M, M] where the simulator measured it on its own finer trajectory
+    (BlueSky: its 1 s steps); instant_relevant (the authors'): the selected intruders at the decision
+    instant only."""
     m = active.shape[-1]
-    if cfg.los_mode == "continuous" and w < m:  # few aircraft active: pairs of the active ones only
+    if cfg.los_mode == "continuous" and closest is not None:
+        dpair = torch.where(pair_valid(activef) > 0, closest, FAR)
+        under = (dpair < cfg.los_nm).to(dpair.dtype).triu(1)
+        d_close, los_pairs = dpair.amin(-1), torch.maximum(st["los_pairs"], under)
+    elif cfg.los_mode == "continuous" and w < m:  # few aircraft active: pairs of the active ones only
         d_close, los_pairs = separation_compact(st["pos"], p1, active, st["los_pairs"], cfg.los_nm, w)
     elif cfg.los_mode == "continuous":
         dpair = closest_approach(st["pos"], p1, activef)
@@ -53,10 +59,10 @@ def step_reward(d_close, active, action, los_nm: float, r):
     return torch.where(active, reward, 0.0), changed
 
 
-def traffic_update(sectors, cfg, st: dict, flown, active, los_now, changed, los_pairs):
+def traffic_update(sectors, cfg, st: dict, flown, active, los_now, changed, los_pairs, tas_entry: float):
     """The state after the step (flown = the simulator's new s, v, acc, pos): LOS marks, departures (the goal
-    reached, or a LOS with on_los=remove), the next arrivals at their route's start -> (new state tensors,
-    left_now [E, M], entering [E, M])."""
+    reached, or a LOS with on_los=remove), the next arrivals at their route's start, the metric accumulators
+    (metrics) -> (new state tensors, left_now [E, M], entering [E, M])."""
     s1, v1, acc1, p1 = flown
     los = st["los"] | los_now
     reached = active & (s1 >= sectors.length[st["route"]] - cfg.goal_radius_nm)
@@ -70,8 +76,19 @@ def traffic_update(sectors, cfg, st: dict, flown, active, los_now, changed, los_
         t=t, s=s1, v=v1, acc=acc1, pos=torch.where(entering.unsqueeze(-1), start, p1), entered=entered,
         left=left, los=los, success=st["success"] | (reached & ~los), los_pairs=los_pairs,
         speed_changes=st["speed_changes"] + changed.sum(-1),
+        **metrics(cfg.step_s, st, t, s1, v1, active, left_now, tas_entry),
     )
     return new, left_now, entering
+
+
+def metrics(step_s: float, st: dict, t, s1, v1, active, left_now, tas_entry: float) -> dict:
+    """The controller's metric accumulators after the step (nothing else reads them): each aircraft leaving
+    now adds its delay, time flown ((t - arrival) steps) minus its distance flown at the entry speed, rounded
+    to 0.1 s (always-hold at a constant entry speed: exactly 0); every active aircraft adds |TAS change| (kt)."""
+    delay = (t.unsqueeze(-1) - st["arrival"]).float() * step_s - s1 * (3600.0 / tas_entry)
+    delay_ds = torch.where(left_now, torch.round(delay * 10.0), 0.0).sum(-1).long()
+    dv = torch.where(active, (v1 - st["v"]).abs(), 0.0).sum(-1)
+    return dict(delay_ds=st["delay_ds"] + delay_ds, tas_change=st["tas_change"] + dv)
 
 
 def episode_end(entered, left, t, max_steps: int):
@@ -82,12 +99,15 @@ def episode_end(entered, left, t, max_steps: int):
     return episode_done, truncated
 
 
-def step(sectors, cfg, max_steps: int, st: dict, action, active, activef, flown, w: int):
-    """Everything of a decision step after the simulator flew it (flown: its new s, v, acc, pos) -> (the
+def step(sectors, cfg, max_steps: int, st: dict, action, active, activef, flown, w: int, tas_entry: float,
+         closest=None):
+    """Everything of a decision step after the simulator flew it (flown: its new s, v, acc, pos; tas_entry:
+    the TAS aircraft enter at, kt; closest: the simulator's own pairwise closest approach, or None) -> (the
     new state tensors, the step's extras: reward [E, M, 1], left_now, entering, done and truncated [E, 1])."""
-    d_close, los_now, los_pairs = separation(sectors, cfg, st, flown[0], flown[3], active, activef, w)
+    d_close, los_now, los_pairs = separation(sectors, cfg, st, flown[0], flown[3], active, activef, w, closest)
     reward, changed = step_reward(d_close, active, action, cfg.los_nm, cfg.reward)
-    new, left_now, entering = traffic_update(sectors, cfg, st, flown, active, los_now, changed, los_pairs)
+    new, left_now, entering = traffic_update(sectors, cfg, st, flown, active, los_now, changed, los_pairs,
+                                             tas_entry)
     episode_done, truncated = episode_end(new["entered"], new["left"], new["t"], max_steps)
     extra = dict(reward=reward.unsqueeze(-1), left_now=left_now, entering=entering, done=episode_done | truncated,
                  truncated=truncated)
@@ -117,4 +137,6 @@ def episode_stats(st: dict, overflow) -> dict:
         score=st["success"].sum(-1), los_aircraft=st["los"].sum(-1), los_pairs=st["los_pairs"].sum((-1, -2)).long(),
         speed_changes=st["speed_changes"].clone(), aircraft=torch.full((n,), m, dtype=torch.long, device=st["s"].device),
         intruder_overflow=overflow.clone(), steps=st["t"].clone(), sector=st["sector"].clone(),
+        departed=st["left"].sum(-1), delay_ds=st["delay_ds"].clone(),
+        tas_change_dkt=torch.round(st["tas_change"] * 10.0).long(),
     )

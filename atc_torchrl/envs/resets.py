@@ -12,7 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from atc_torchrl.envs.compiled import OBS_FLAGS, flags_in
 from atc_torchrl.envs.layout import STATE_KEYS
 from atc_torchrl.envs.separation import active_width
-from atc_torchrl.sim.scenario import draw_arrivals
+from atc_torchrl.sim.scenario import draw_arrivals, draw_branches
 
 
 class EpisodeResets:
@@ -23,8 +23,7 @@ class EpisodeResets:
         st = self._empty_state(n)
         ns = self.sectors.num_routes.shape[0]
         sector = torch.randint(0, ns, (n,), generator=self.rng, device=self.device)
-        arrival, local = draw_arrivals(self.sectors.num_routes[sector], self.m, self.gap_min, self.gap_max, self.rng,
-                                       self._routes_max, self.traffic)
+        arrival, local = self._draw_traffic(sector)
         st["sector"] = sector
         st["arrival"] = arrival
         st["route"] = self.sectors.route_offset[sector].unsqueeze(-1) + local
@@ -32,6 +31,18 @@ class EpisodeResets:
         st["entered"] = arrival == 0
         st["pos"] = self.sectors.locate(st["route"], st["s"]) * st["entered"].unsqueeze(-1)
         return st
+
+    def _draw_traffic(self, sector: torch.Tensor):
+        """Arrival steps and local routes [n, M] of episodes of `sector` [n]: arrivals per stream, each arrival of
+        a diverging stream on a branch drawn uniformly. With no diverge in the set a stream is a route: the
+        draws, and so the episodes, of one stream per route."""
+        sec = self.sectors
+        if not sec.has_diverge:
+            return draw_arrivals(sec.num_routes[sector], self.m, self.gap_min, self.gap_max, self.rng,
+                                 self._routes_max, self.traffic)
+        arrival, stream = draw_arrivals(sec.num_streams[sector], self.m, self.gap_min, self.gap_max, self.rng,
+                                        self._streams_max, self.traffic)
+        return arrival, draw_branches(stream, sec.stream_routes[sector], sec.stream_branches[sector], self.rng)
 
     def _reset_episodes(self, tensordict):
         """All episodes anew (no `_reset`, or the first reset), the restored ones (load_state_dict), or those

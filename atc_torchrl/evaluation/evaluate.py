@@ -86,6 +86,7 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     `desc` names the progress bar (default: the stream). resume = (file, identity): an evaluation of one
     episode stream per process (BlueSky's) saves its episodes to `file` (worker w: `file`.w) after each one
     and goes on from there when started again with the same identity (evaluation/partial.py)."""
+    from atc_torchrl.evaluation.metrics import commanded_by_bluesky, controller_metrics
     from atc_torchrl.evaluation.rollout import summarize
 
     cfg = env_cfg if isinstance(env_cfg, dict) else asdict(env_cfg)
@@ -101,12 +102,12 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
     summary = summarize(raw)
     n = max(len(raw["score"]), 1)
     aircraft = sum(raw["aircraft"]) or 1
+    commanded = commanded_by_bluesky(cfg)  # MVP: BlueSky's own speed changes, the advisories are all hold
     summary.update(
         score_fraction=round(sum(raw["score"]) / aircraft, 4),
-        speed_changes_per_aircraft=round(sum(raw["speed_changes"]) / aircraft, 4),
-        speed_changes_per_episode=round(sum(raw["speed_changes"]) / n, 4),
-        speed_manoeuvres_per_aircraft=(None if raw["speed_manoeuvres"] is None
-                                       else round(sum(raw["speed_manoeuvres"]) / aircraft, 4)),
+        **controller_metrics(raw, bluesky_commanded=commanded),
+        speed_changes_from="bluesky commanded speeds" if commanded else "advisories",
+        speed_changes_per_episode=round(sum(raw["bluesky_speed_changes" if commanded else "speed_changes"]) / n, 4),
         intruder_overflow_per_episode=round(sum(raw["intruder_overflow"]) / n, 4),
         episode_steps_mean=round(sum(raw["steps"]) / n, 2),
         action_counts={"decelerate": raw["actions"][0], "hold": raw["actions"][1], "accelerate": raw["actions"][2]},
@@ -120,23 +121,30 @@ def evaluate_policy(policy, env_cfg: dict, episodes: int, num_envs: int, seed: i
         simulator=simulator,
     )
     names = [sec.name for sec in resolve_case(cfg["case"])]
-    if len(names) > 1:  # a mix (case D): each sector's episodes on their own
-        summary["per_sector"] = {name: _sector_summary(raw, i) for i, name in enumerate(names)}
+    if len(names) > 1:  # a mix (case D, a generated pool): each sector's episodes on their own
+        summary["per_sector"] = {name: _sector_summary(raw, i, commanded) for i, name in enumerate(names)}
     if "bluesky_los_pairs" in raw:  # BlueSky's own conflict detection, 1 s checks with a los_nm zone
         summary.update(
             bluesky_cd_los_pairs_per_episode=round(sum(raw["bluesky_los_pairs"]) / n, 4),
             bluesky_cd_los_aircraft_per_episode=round(sum(raw["bluesky_los_aircraft"]) / n, 4),
         )
+    if "bluesky_speed_changes" in raw:  # what BlueSky commanded, whatever the policy (MVP: the counts above)
+        summary.update(bluesky_speed_changes_per_aircraft=round(sum(raw["bluesky_speed_changes"]) / aircraft, 4),
+                       bluesky_speed_manoeuvres_per_aircraft=round(sum(raw["bluesky_speed_manoeuvres"]) / aircraft, 4))
     return summary, raw
 
 
-def _sector_summary(raw: dict, sector: int) -> dict:
+def _sector_summary(raw: dict, sector: int, bluesky_commanded: bool = False) -> dict:
+    """One sector's episodes of a mix: their score, LOS and every controller metric (evaluation/metrics.py)."""
+    from atc_torchrl.evaluation.metrics import controller_metrics
+
     rows = [i for i, sec in enumerate(raw["sector"]) if sec == sector]
     score = torch.tensor([raw["score"][i] for i in rows], dtype=torch.float64)
     n = max(len(rows), 1)
     return {"episodes": len(rows), "score_mean": round(score.mean().item(), 4) if rows else None,
             "score_std": round(score.std().item(), 4) if len(rows) > 1 else 0.0,
-            "los_aircraft_per_episode": round(sum(raw["los_aircraft"][i] for i in rows) / n, 4)}
+            "los_aircraft_per_episode": round(sum(raw["los_aircraft"][i] for i in rows) / n, 4),
+            **controller_metrics(raw, rows, bluesky_commanded)}
 
 
 def mode_policy(net: torch.nn.Module, mode: str, seed: int, stream: str = "eval"):

@@ -27,12 +27,19 @@ from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import KT
 from atc_torchrl.sim.scenario_file import PERF_MODELS, Commands, setup_commands, slots_of
 
+FAR = 1e9  # no such pair (the env's separation.FAR: sim/ is imported by envs/, not the other way)
+
 INSTALL_HINT = 'BlueSky is not installed: pip install -e ".[bluesky]" (bluesky-simulator==1.1.1)'
 
 
 # Dynamics constants that are commands, not performance: the rest (rates, envelope) is BlueSky's own model.
 COMMANDED = ("altitude_ft", "cas_init_kt", "cas_decel_target_kt", "cas_accel_target_kt")
 REFEREE_KEYS = ("bluesky_los_pairs", "bluesky_los_aircraft")
+# The speed changes BlueSky commanded (its selected speed, MVP's included), counted as the env counts advisories:
+# a step in which an aircraft's commanded TAS differed from its TAS = a speed change, a run of them one way =
+# a manoeuvre (evaluation/rollout.py). The evaluation reports them as MVP's speed changes (policy=mvp).
+COMMANDED_KEYS = ("bluesky_speed_changes", "bluesky_speed_manoeuvres")
+COMMANDED_TOL_KT = 0.1  # a commanded TAS this close to the TAS is holding (hold's SPD rounds to 1e-4 kt)
 RESOLUTIONS = ("none", "mvp_speed")  # env.bluesky.resolution (atc_torchrl/envs/config.py)
 # resolution = "mvp_speed": BlueSky's MVP on its CD's conflicts (the referee's zone, los_nm), speed only.
 # RFACH (MVP aims for this x the zone) and DTLOOK (look-ahead): BlueSky's defaults, stated so that a scenario
@@ -102,7 +109,8 @@ class BlueSkySim:
     always-hold with it, is the evaluation CLI's policy=mvp.
     """
 
-    name, batched, compilable, restorable, stat_keys = "bluesky", False, False, False, REFEREE_KEYS
+    name, batched, compilable, restorable = "bluesky", False, False, False
+    stat_keys = REFEREE_KEYS + COMMANDED_KEYS
     recording = True  # the log is what BlueSky was sent: always kept
 
     def __init__(self, sectors=None, dynamics=None, step_s: float = 12.0, aircraft: int = 1, *,
@@ -132,6 +140,9 @@ class BlueSkySim:
         self.referee_pairs: set[frozenset] = set()  # distinct pairs BlueSky's own CD saw in LOS
         self.t = 0.0
         self.sector = sectors.sectors[0] if sectors is not None else None
+        # commanded speed changes: each slot's direction at the last step (-1, 0 hold, +1), the counts
+        self.direction, self.commanded = np.zeros(aircraft, np.int8), [0, 0]
+        self._track_xy, self.closest_nm = [], None  # the last step's positions each BlueSky step; pairs' minimum
 
     # ----- the Simulator protocol ----------------------------------------------------------------------
     def start(self, state, idx):
@@ -148,7 +159,8 @@ class BlueSkySim:
         if advised:
             cas_now = self.read([self.commands.acids[k] for k in advised])["cas"].tolist()
             self.run(self.commands.advise(advised, action[0, advised].tolist(), cas_now))
-        self.fly(self.step_s)
+        self._count_commanded(slots, self.fly(self.step_s, track=ids))
+        self.closest_nm = self._closest(slots, state["pos"].shape[1])
         s, v, pos = state["s"], state["v"], state["pos"]
         s1, v1, acc1, p1 = s.clone(), v.clone(), torch.zeros_like(v), pos.clone()
         if ids:
@@ -169,7 +181,35 @@ class BlueSkySim:
     def stats(self):
         pairs = self.referee_pairs
         return {"bluesky_los_pairs": torch.tensor([len(pairs)]),
-                "bluesky_los_aircraft": torch.tensor([len(set().union(*pairs))])}
+                "bluesky_los_aircraft": torch.tensor([len(set().union(*pairs))]),
+                "bluesky_speed_changes": torch.tensor([self.commanded[0]]),
+                "bluesky_speed_manoeuvres": torch.tensor([self.commanded[1]])}
+
+    def _closest(self, slots, m: int) -> torch.Tensor:
+        """Every pair's closest approach over the step [1, M, M] (nm; FAR where a slot is not active), from
+        BlueSky's own positions at each of its steps (straight between them): the env's LOS check uses it
+        instead of a straight line between the decision instants, which MVP's speed changes within the step
+        bend by up to ~10 m (docs/bluesky.md, "Two LOS counts")."""
+        out = torch.full((1, m, m), FAR)
+        if len(slots) > 1:
+            xy = np.stack(self._track_xy)  # [steps + 1, n, 2]
+            d0 = xy[:-1, :, None] - xy[:-1, None]  # [steps, n, n, 2]: the relative position at each step's start
+            dd = (xy[1:, :, None] - xy[1:, None]) - d0
+            f = np.clip(-(d0 * dd).sum(-1) / np.maximum((dd * dd).sum(-1), 1e-12), 0.0, 1.0)
+            d = np.linalg.norm(d0 + f[..., None] * dd, axis=-1).min(0)
+            np.fill_diagonal(d, FAR)
+            idx = torch.as_tensor(slots)
+            out[0, idx.unsqueeze(-1), idx] = torch.as_tensor(d, dtype=torch.float32)
+        return out
+
+    def _count_commanded(self, slots, direction):
+        """This step's commanded direction of the aircraft in `slots` -> the speed change and manoeuvre counts."""
+        if not slots:
+            return
+        prev = self.direction[slots]
+        self.commanded[0] += int((direction != 0).sum())
+        self.commanded[1] += int(((direction != 0) & (direction != prev)).sum())
+        self.direction[slots] = direction
 
     def describe(self) -> str:
         return f"sector {self.sector.name}" if self.sector is not None else ""
@@ -207,6 +247,7 @@ class BlueSkySim:
         if bs.traf.ntraf:
             raise BlueSkyError(f"{bs.traf.ntraf} aircraft survived the episode reset")
         self.log, self.referee_pairs, self.t = [], set(), 0.0
+        self.direction[:], self.commanded = 0, [0, 0]
         setup = setup_commands(self.performance, self.sub_dt, self.cd_zone_nm)  # resolution off
         self.run(setup + list(MVP_COMMANDS) if self.resolution == "mvp_speed" else setup)
 
@@ -217,15 +258,28 @@ class BlueSkySim:
                 "process): use one bluesky env per process, e.g. one per collector worker"
             )
 
-    def fly(self, seconds: float):
-        """Fly `seconds` of simulated time in BlueSky steps of sub_dt; collect the LOS pairs its CD reports."""
+    def fly(self, seconds: float, track=()):
+        """Fly `seconds` of simulated time in BlueSky steps of sub_dt; collect the LOS pairs its CD reports.
+        -> the commanded direction of the aircraft `track` (ids) over the interval, int8 [len(track)]: -1 / +1
+        where BlueSky's commanded TAS (autopilot or resolution, after its performance limits) was below / above
+        the TAS in some step (both: the sign of the interval's TAS change), 0 where it held."""
         bs = self.bs
         self._check_owner()
         n = round(seconds / self.sub_dt)
-        cd = bs.traf.cd
+        cd, traf = bs.traf.cd, bs.traf
+        idx = np.asarray(traf.id2idx(list(track)), dtype=np.int64) if len(track) else np.zeros(0, np.int64)
+        tas0 = tas = np.asarray(traf.tas)[idx]
+        down, up, tol = np.zeros(len(idx), bool), np.zeros(len(idx), bool), COMMANDED_TOL_KT * KT
+        self._track_xy = [self._xy(idx)] if len(idx) else []
         for _ in range(n):
             bs.sim.step()
             self._collect_los()
+            if len(idx):  # the target this step flew to against the TAS it started from
+                gap = np.asarray(traf.aporasas.tas)[idx] - tas
+                down |= gap < -tol
+                up |= gap > tol
+                tas = np.asarray(traf.tas)[idx]
+                self._track_xy.append(self._xy(idx))
         # BlueSky runs its CD before moving the aircraft, so its checks in this interval saw the positions at
         # 0 .. n-1 steps: check the final one too (an env may delete an aircraft now; a pair still in LOS at
         # the next step is not counted twice: CD counts a pair when it enters LOS).
@@ -233,6 +287,13 @@ class BlueSkySim:
             cd.update(bs.traf, bs.traf)
             self._collect_los()
         self.t += n * self.sub_dt
+        both = np.where(tas > tas0, 1, -1)
+        return np.where(down & up, both, up.astype(np.int8) - down.astype(np.int8)).astype(np.int8)
+
+    def _xy(self, idx) -> np.ndarray:
+        """Local x, y (nm) of the aircraft at BlueSky indices `idx`, [n, 2]."""
+        traf = self.bs.traf
+        return aeqd_forward(np.asarray(traf.lat)[idx], np.asarray(traf.lon)[idx], self.sector.center)
 
     def _collect_los(self):
         cd = self.bs.traf.cd

@@ -18,7 +18,8 @@ def draw_arrivals(
 
     One aircraft enters on every route at step 0; after that each route draws its next inter-arrival time
     uniformly from min_gap..max_gap steps, until `aircraft` have entered (ties go to the lower route index).
-    `num_routes` [n] holds each episode's route count (case D mixes sectors with 2 and 3 routes); r_max, at
+    `num_routes` [n] holds each episode's route count (case D mixes sectors with 2 and 3 routes), or its count
+    of arrival streams (a diverge is one stream: draw_branches then picks each arrival's route); r_max, at
     least its largest, is read from it when not given (a host read: the sync-free path passes it).
     `traffic` (lo, hi): each episode draws a traffic multiplier uniformly in [lo, hi] and divides its gaps by
     it (whole steps, at least one); None keeps the gaps as drawn (a fixed multiplier is in min_gap, max_gap).
@@ -40,6 +41,18 @@ def draw_arrivals(
     return times.flatten(1).gather(1, order), route.flatten(1).gather(1, order)
 
 
+def draw_branches(stream: torch.Tensor, routes: torch.Tensor, branches: torch.Tensor,
+                  generator: torch.Generator) -> torch.Tensor:
+    """The local route of each arrival of draw_arrivals' streams `stream` [n, A]: a branch of its stream drawn
+    uniformly (a diverge is one stream: its aircraft enter once, then take a branch). routes [n, S, B]: each
+    episode's streams' local routes (-1 padding); branches [n, S]: their counts."""
+    n, s, b = routes.shape
+    count = branches.gather(1, stream)
+    pick = (torch.rand(stream.shape, generator=generator, device=stream.device) * count).long()
+    pick = torch.minimum(pick, count - 1)  # rand < 1, but its float product may round up to the count
+    return routes.reshape(n, s * b).gather(1, stream * b + pick)
+
+
 def arrival_gap_steps(arrival_min_s: float, arrival_max_s: float, step_s: float) -> tuple[int, int]:
     """Inter-arrival bounds in whole steps (3-6 min in 12 s steps -> 15..30)."""
     return round(arrival_min_s / step_s), round(arrival_max_s / step_s)
@@ -59,17 +72,25 @@ def per_hour(arrival_min_s: float, arrival_max_s: float, multiplier: float) -> f
 
 
 class TrafficWarning(UserWarning):
-    """Demand over what the sector can hold: arrivals closer than the separation minimum on a route."""
+    """Demand over what the sector can hold: arrivals closer than the separation minimum on a route, or a shared
+    stretch or crossing over its capacity (sim/capacity.py)."""
 
 
-def check_route_capacity(cfg, multiplier: float, tas_kt: float):
-    """Warn when the densest arrivals on a route enter closer than the separation minimum (at the entry speed):
-    those aircraft are in loss of separation on entry, whatever any policy does."""
+def route_capacity_line(cfg, multiplier: float, tas_kt: float) -> str | None:
+    """The densest arrivals on a route entering closer than the separation minimum (at the entry speed), as a
+    line: those aircraft are in loss of separation on entry, whatever any policy does. None when they do not."""
     gap_s = round(cfg.arrival_min_s / multiplier / cfg.step_s) * cfg.step_s
     gap_nm = gap_s * tas_kt / 3600.0
-    if gap_nm < cfg.los_nm:
-        warnings.warn(
-            f"env.traffic: arrivals {gap_s:.0f} s apart on a route enter {gap_nm:.1f} nm apart at {tas_kt:.0f} kt, "
+    if gap_nm >= cfg.los_nm:
+        return None
+    return (f"env.traffic: arrivals {gap_s:.0f} s apart on a route enter {gap_nm:.1f} nm apart at {tas_kt:.0f} kt, "
             f"under the {cfg.los_nm} nm minimum: demand over the route's capacity "
-            f"({per_hour(cfg.arrival_min_s, cfg.arrival_max_s, multiplier):.1f} aircraft/h per route on average)",
-            TrafficWarning, stacklevel=3)
+            f"({per_hour(cfg.arrival_min_s, cfg.arrival_max_s, multiplier):.1f} aircraft/h per route on average)")
+
+
+def check_route_capacity(cfg, multiplier: float, tas_kt: float, stacklevel: int = 3) -> str | None:
+    """route_capacity_line as a TrafficWarning; -> the line, or None."""
+    line = route_capacity_line(cfg, multiplier, tas_kt)
+    if line:
+        warnings.warn(line, TrafficWarning, stacklevel=stacklevel)
+    return line
