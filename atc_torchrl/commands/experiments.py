@@ -7,7 +7,7 @@
     python -m atc_torchrl experiments ship RUN_DIR_OR_CHECKPOINT policies/NAME.pt [--weights last|best]
 
 NAME: an experiment of experiments/registry.py (performance, convergence, scaling, actions, transfer,
-referee), or all (every one; each training job once). Each writes <out>/<name>/<name>.csv, <name>.md and PNG figures; rerunning the same command skips what
+referee, benchmark: its budgets tiny|quick|full, docs/benchmark.md), or all (every one; each training job once). Each writes <out>/<name>/<name>.csv, <name>.md and PNG figures; rerunning the same command skips what
 is done and resumes interrupted training from checkpoints/last.pt. Exit codes: 0 done, 1 some job or
 evaluation failed (one line each; rerun to retry), 2 bad input, 130 interrupted (rerun to resume).
 """
@@ -24,7 +24,7 @@ from pathlib import Path
 from atc_torchrl.commands.app import exit_code
 from atc_torchrl.errors import Interrupted
 from atc_torchrl.experiments import registry
-from atc_torchrl.experiments.budgets import BUDGETS, CASES, VARIANTS, Options
+from atc_torchrl.experiments.budgets import BUDGETS, CASES, QUICK_ONLY, VARIANTS, Options
 
 NAMES = (*registry.EXPERIMENTS, *registry.COMMANDS)
 INTERRUPTED = ("running training saved checkpoints/last.pt, a running BlueSky evaluation its finished episodes; "
@@ -54,6 +54,8 @@ def _parser() -> Parser:
                    help="speed-change penalty of the baselines (the paper's: 0, none)")
     p.add_argument("--mvp", action="store_true", help="performance: also fly BlueSky's MVP (speed only)")
     p.add_argument("--weights", choices=("last", "best"), default="last", help="ship: which checkpoint of a run")
+    p.add_argument("--methods", default="", help="benchmark: only these methods, comma-separated (scripted policy "
+                   "names, shipped policy file stems, mvp; default: all of the budget's)")
     only = p.add_mutually_exclusive_group()
     only.add_argument("--no-train", action="store_true",
                       help="train nothing: evaluate and report the jobs that are done (the others: how far they are)")
@@ -86,12 +88,15 @@ def options(args, p: Parser) -> Options:
         p.error(f"--seeds {args.seeds!r}: give distinct non-negative integers")
     cases = _choices(p, "--cases", args.cases, CASES)
     variants = _choices(p, "--variants", args.variants, VARIANTS)
-    out = Path(args.out or ("experiments" if args.budget == "full" else "experiments/tiny"))
+    if args.budget not in ("tiny", "full") and args.name not in QUICK_ONLY:
+        p.error(f"--budget {args.budget}: the benchmark's budget only; {args.name} runs on tiny or full")
+    out = Path(args.out or ("experiments/tiny" if args.budget == "tiny" else "experiments"))
     argv = [f"--budget {args.budget}", f"--out {out}", f"--jobs {args.jobs}", f"--cases {','.join(cases)}",
             f"--variants {','.join(variants)}", f"--seeds {','.join(map(str, seeds))}"]
     argv += [f"--psi-baselines {args.psi_baselines:g}"] * (args.psi_baselines != 0) + ["--mvp"] * args.mvp
     return Options(BUDGETS[args.budget], out, args.jobs, args.threads or job_threads(args.jobs), cases, variants, seeds,
-                   args.psi_baselines, args.mvp, not args.no_train, not args.report_only, tuple(argv))
+                   args.psi_baselines, args.mvp, not args.no_train, not args.report_only, tuple(argv),
+                   tuple(x.strip() for x in args.methods.split(",") if x.strip()))
 
 
 def job_threads(jobs: int) -> int:
@@ -127,6 +132,10 @@ def main(argv=None) -> int:
         if args.name == "list":
             print(runner.status(opts))
             return 0
+        if args.name == "benchmark":  # its own loop: a progress line after each round of evaluations
+            from atc_torchrl.experiments import benchmark
+
+            return benchmark.run(opts)
         names = list(registry.EXPERIMENTS) if args.name == "all" else [args.name]
         return runner.run(names, opts)
     except Interrupted as exc:  # SIGTERM, or a job's: the line says what every running job kept

@@ -34,6 +34,8 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     if partial is not None and env.batch_size[0] != 1:
         raise ValueError("a resumable evaluation plays one episode stream (num_envs=1)")
     saved = partial.load() if partial is not None else None  # restores the generators first: the same episodes
+    if hasattr(policy, "bind_env"):  # a policy that reads the episodes in advance (the oracle)
+        policy.bind_env(env)
     td = env.reset()
     # Every environment contributes the same number of episodes: keeping simply the first N to finish
     # would favour short episodes in the last round.

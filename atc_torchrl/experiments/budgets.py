@@ -10,7 +10,7 @@ rolling score, as the paper reports 100k. The tiny budget exercises every experi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from atc_torchrl.models.registry import NETWORKS, PAPER_NAME  # noqa: F401 (PAPER_NAME: the experiments' labels)
@@ -67,6 +67,11 @@ BUDGETS = {
     ),
 }
 
+# quick: the benchmark's first look (experiments/benchmark.py, 50 fresh episodes a cell); the paper's
+# experiments have tiny and full only (the command refuses --budget quick for them: QUICK_ONLY)
+BUDGETS["quick"] = replace(BUDGETS["full"], name="quick", eval_episodes=50, referee_episodes=20)
+QUICK_ONLY = ("benchmark", "list")
+
 
 @dataclass(frozen=True)
 class Options:
@@ -84,6 +89,7 @@ class Options:
     train: bool = True  # False (--no-train): evaluate and report the jobs that are done, train nothing
     run: bool = True  # False (--report-only): write the reports from what is done, train and evaluate nothing
     argv: tuple = field(default=(), compare=False)  # the command line, as given (for the reports)
+    methods: tuple = ()  # benchmark: play only these methods (empty: all); the report still reads every one done
 
     def psi(self, variant: str) -> float:
         """The speed-change penalty a variant trains with: D2MAV-A the env default (the paper's 0.001)."""

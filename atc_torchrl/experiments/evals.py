@@ -87,10 +87,11 @@ def scripted_eval(opts: Options, policy: str, case: str, setting: str = "project
 
 
 def scripted_policies(bluesky: bool) -> list[str]:
-    """The scripted policies of models/registry.py; those that need BlueSky (mvp) only when `bluesky`."""
+    """The scripted policies of models/registry.py; those that need BlueSky (mvp) only when `bluesky`; not the
+    offline oracle (seconds an episode; the benchmark plays it)."""
     from atc_torchrl.models.registry import SCRIPTED
 
-    return [name for name, p in SCRIPTED.items() if bluesky or p.simulator != "bluesky"]
+    return [name for name, p in SCRIPTED.items() if (bluesky or p.simulator != "bluesky") and not p.offline]
 
 
 # A job's weights in the output folder, from its runs/ folder on (the greedy .*/ takes the last runs/ in the path)

@@ -14,6 +14,7 @@ EXPERIMENTS = {
     "actions": "atc_torchrl.experiments.actions",
     "transfer": "atc_torchrl.experiments.transfer",
     "referee": "atc_torchrl.experiments.referee",
+    "benchmark": "atc_torchrl.experiments.benchmark",
 }
 COMMANDS = ("all", "list", "ship")  # the command's other names: every experiment, their progress, a policy file
 

@@ -32,13 +32,15 @@ class Network:
 class Scripted:
     """A scripted policy: `build(action_seed)` makes it (a TensorDictModuleBase writing ("agents", "action");
     the seed is for those that draw actions), `label` names it in figures; `simulator`: the one it needs
-    (None: any); `env`: the env fields it sets (dotted path -> value); `paper_name`: its row in the paper."""
+    (None: any); `env`: the env fields it sets (dotted path -> value); `paper_name`: its row in the paper;
+    `offline`: it reads the episode's future arrivals (env.state), so it is a bound, not a controller."""
 
     build: Callable[[int], object]
     label: str
     simulator: Optional[str] = None
     env: dict = field(default_factory=dict)
     paper_name: Optional[str] = None
+    offline: bool = False  # plans the whole episode in advance (the oracle): the benchmark's, not the paper's tables
 
 
 # The experiments train the networks in this order (their default --variants).
@@ -58,7 +60,17 @@ SCRIPTED = {
     # always hold, with BlueSky's own conflict resolution (MVP, speed only) flying the speeds
     "mvp": Scripted(lambda seed: ConstantPolicy(1), "BlueSky's MVP, speed only", simulator="bluesky",
                     env={"bluesky.resolution": "mvp_speed"}),
+    # plans every episode in advance from env.state (a MILP, atc_torchrl/oracle/): the best known score
+    "oracle": Scripted(lambda seed: _oracle(), "oracle (MILP plan, offline)", simulator="vector",
+                       offline=True),
 }
+
+
+def _oracle():
+    from atc_torchrl.oracle import OraclePolicy  # scipy's milp: imported only when the oracle is played
+
+    return OraclePolicy()
+
 
 PAPER_NAME = {name: p.paper_name for name, p in {**NETWORKS, **SCRIPTED}.items() if p.paper_name}
 

@@ -1,0 +1,330 @@
+"""The oracle's plan of one episode: every aircraft's passage times at knots along its route, a mixed-integer
+program solved by HiGHS (scipy.optimize.milp).
+
+Variables: T[i, k], aircraft i's time (s) at knot k of its route (the entry fixed at its arrival step); the plan
+is linear in between, so the time at any distance is a linear form of two variables. Constraints:
+- speed: every stretch between knots flown within [v_min, v_max] of the plan (the envelope less a margin), and
+  from the entry, where the aircraft flies its entry speed, no sooner / later than full acceleration /
+  deceleration allows; consecutive stretches' paces (s/nm) differ by at most what the acceleration gives;
+- separation: for every pair of aircraft and every conflict zone of their routes (geometry.py), the staircase
+  of the order they pass in: fixed for two aircraft on one route (first in, first out: consecutive pairs only),
+  a binary with big-M terms otherwise; pairs whose time windows rule out an order (or make it automatic) get
+  no binary. Transitivity cuts: on one route, a follower never passes a zone before an aircraft its leader
+  gave way to.
+Objective: the total time flown (the least delay) plus LOST_WEIGHT per aircraft given up: a first solve has
+none; if it is infeasible (or finds nothing in its time limit), a second one lets aircraft be given up (a
+binary each; a pair's constraints relax only when both are given up, as a loss of separation takes two).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.sparse import coo_matrix
+
+LOST_WEIGHT = 1.0e5  # s of total flight time one aircraft given up is worth: more than any plan's total delay
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """The plan's settings (the oracle's defaults, measured in docs/oracle.md)."""
+
+    margin_nm: float = 0.6  # separation above los_nm in the plan (tracking error; the zone grid adds up to h)
+    grid_nm: float = 0.4  # resolution of the conflict zones (geometry.py)
+    speed_margin_kt: float = 0.0  # the plan flies within [tas_min + m, tas_max - m] (0: the targets, held exactly)
+    accel_factor: float = 1.0  # pace change per nm: this times what the acceleration gives at the entry speed
+    knot_nm: float = 15.0  # longest stretch between knots
+    row_nm: float = 0.8  # zone staircase rows merged over this much of the first aircraft's path
+    node_limit: int = 500  # HiGHS branch-and-bound nodes per solve (deterministic; the incumbent is kept)
+    time_limit_s: float = 10.0  # and a wall-clock safety net (reached only on a loaded machine)
+    mip_gap: float = 1e-3
+
+
+@dataclass
+class Plan:
+    """Knots (s nm, t s) of each aircraft [M][K_i], which aircraft the plan gives up, and the solve's record."""
+
+    knots_s: list
+    knots_t: list
+    lost: np.ndarray
+    status: str
+    solve_s: float
+    binaries: int
+    rows: int
+
+
+class Kin:
+    """The speed envelope the plan uses and the time to a distance from the entry (full acceleration to
+    v_max, full deceleration to v_min), in s."""
+
+    def __init__(self, tas_min, tas_max, tas_init, rate_kts, speed_margin):
+        self.v_lo, self.v_hi, self.v0, self.a = tas_min + speed_margin, tas_max - speed_margin, tas_init, rate_kts
+
+    def ramp_knots(self, parts: int = 4):
+        """Distances (nm) at which full acceleration from the entry speed is 1/parts, 2/parts... done."""
+        t = np.linspace(0, abs(self.v_hi - self.v0) / self.a, parts + 1)[1:]
+        return (self.v0 * t + self.a * t * t / 2) / 3600.0
+
+    def t_min(self, s):
+        return self._t(np.asarray(s, dtype=float), self.v_hi, 1.0)
+
+    def t_max(self, s):
+        return self._t(np.asarray(s, dtype=float), self.v_lo, -1.0)
+
+    def _t(self, s, v_end, sign):
+        ramp = abs(v_end - self.v0) / self.a  # s to reach v_end
+        d_ramp = (self.v0 + v_end) / 2 * ramp / 3600.0
+        disc = np.maximum(self.v0 ** 2 + sign * 2 * self.a * 3600.0 * s, 0.0)
+        t_in = (np.sqrt(disc) - self.v0) / (sign * self.a) if ramp > 0 else s * 3600 / self.v0
+        return np.where(s <= d_ramp, t_in, ramp + (s - d_ramp) * 3600.0 / v_end)
+
+
+def trail_rows(ks: np.ndarray, sep: float) -> np.ndarray:
+    """Rows (X on the leader, Y on the follower) of in-trail separation on one route: at every knot p, the
+    leader is past p + sep when the follower is at p, and past p when the follower is at p - sep. The plans are
+    linear between knots, so the along-route gap is checked wherever it can be smallest."""
+    end = ks[-1]
+    a = [(min(p + sep, end), p) for p in ks]
+    b = [(p, p - sep) for p in ks if p - sep >= 0]
+    return np.array(sorted(set(a + b)))
+
+
+def stretch_rows(rows: np.ndarray, kf: np.ndarray, ks: np.ndarray, sep: float, a0: float, a1: float,
+                 off: float) -> np.ndarray:
+    """A zone's rows (first ahead) with those of a shared stretch (the first's s in [a0, a1], the second's at
+    s + off) replaced by in-trail rows at the knots of either: exact there, as the plans are linear between."""
+    keep = rows[(rows[:, 0] < a0 + sep) | (rows[:, 0] > a1)]
+    lo, hi = a0 + sep, a1
+    trail = [(q, q + off - sep) for q in kf if lo <= q <= hi]
+    trail += [(p - off + sep, p) for p in ks if lo <= p - off + sep <= hi]
+    trail += [(lo, lo + off - sep), (hi, hi + off - sep)]
+    return np.array(sorted(set(map(tuple, keep.tolist())) | set(trail)))
+
+
+def merge_rows(rows: np.ndarray, width: float) -> np.ndarray:
+    """Fewer, conservative staircase rows: each run of rows spanning at most `width` nm of X becomes one row
+    (the run's last X, its first, smallest, Y)."""
+    if len(rows) < 2 or width <= 0:
+        return rows
+    out, k = [], 0
+    while k < len(rows):
+        j = k
+        while j + 1 < len(rows) and rows[j + 1, 0] - rows[k, 0] <= width:
+            j += 1
+        out.append((rows[j, 0], rows[k, 1]))
+        k = j + 1
+    return np.array(out)
+
+
+def route_knots(geom, routes, base_sep: float, knot_nm: float, ramp=()) -> dict:
+    """Knots of each global route of `routes`: the entry, along the acceleration from it (`ramp`), the exit,
+    the zones' bounds, filled to knot_nm."""
+    knots = {}
+    for r in routes:
+        pts = {0.0, float(geom.end[r]), float(geom.extent[r]), *(float(x) for x in ramp if x < geom.end[r])}
+        for o in routes:
+            if o != r:
+                for z in geom.zones(r, o, base_sep):
+                    pts.update(z.a_range)
+        pts = np.array(sorted(pts))
+        pts = pts[np.concatenate([[True], np.diff(pts) > 0.3])]  # knots closer than 0.3 nm merge
+        pts[-1] = geom.extent[r]
+        filled = [pts[0]]
+        for p in pts[1:]:
+            n = max(1, math.ceil((p - filled[-1]) / knot_nm))
+            filled += list(np.linspace(filled[-1], p, n + 1)[1:])
+        knots[r] = np.array(filled)
+    return knots
+
+
+class _Rows:
+    """Sparse rows lb <= A x <= ub, built row by row."""
+
+    def __init__(self):
+        self.r, self.c, self.v, self.lb, self.ub = [], [], [], [], []
+
+    def add(self, cols, vals, lb=-np.inf, ub=np.inf):
+        n = len(self.lb)
+        self.r += [n] * len(cols)
+        self.c += list(cols)
+        self.v += list(vals)
+        self.lb.append(lb)
+        self.ub.append(ub)
+
+    def constraint(self, nvar):
+        a = coo_matrix((self.v, (self.r, self.c)), shape=(len(self.lb), nvar)).tocsr()
+        return LinearConstraint(a, np.array(self.lb), np.array(self.ub))
+
+
+def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, entry_s: np.ndarray,
+                 pair_margin: dict | None = None) -> Plan:
+    """Plan one episode: `routes` [M] global route per slot (arrival order), `entry_s` [M] entry times (s).
+    pair_margin: extra separation (nm) for slot pairs (i, j) that a previous plan's flight found too close."""
+    t0 = time.perf_counter()
+    pair_margin = pair_margin or {}
+    m = len(routes)
+    base = los_nm + cfg.margin_nm
+    knots = route_knots(geom, sorted(set(routes.tolist())), base, cfg.knot_nm, kin.ramp_knots())
+    off = np.concatenate([[0], np.cumsum([len(knots[r]) for r in routes])])
+    nt = int(off[-1])
+
+    def at(i, s):  # (columns, weights) of aircraft i's time at distance s (linear between knots)
+        ks = knots[routes[i]]
+        k = min(max(int(np.searchsorted(ks, s, side="right")) - 1, 0), len(ks) - 2)
+        w = min(max(float((s - ks[k]) / (ks[k + 1] - ks[k])), 0.0), 1.0)
+        return [off[i] + k, off[i] + k + 1], [1.0 - w, w]
+
+    early = lambda i, s: entry_s[i] + kin.t_min(s)  # noqa: E731 (windows: the fastest / slowest arrival at s)
+    late = lambda i, s: entry_s[i] + kin.t_max(s)  # noqa: E731
+
+    # Separation: per pair and zone, the orders the windows leave possible.
+    shared = None  # the shared stretches of the route pairs (tensors.py), when the sector set has them
+    if hasattr(geom.sectors, "trail_a0"):
+        shared = tuple(x.cpu().numpy() for x in (geom.sectors.trail_a0, geom.sectors.trail_a1, geom.sectors.trail_off))
+    # (i, j, zone (-1: in trail), orders [(first, second, rows [n, 2] X on first / Y on second, possible by
+    # the windows, big-M per row)], the first-come order)
+    pairs = []
+    last_on_route = {}
+    for j in range(m):
+        for i in range(j):
+            ri, rj = int(routes[i]), int(routes[j])
+            if ri == rj and last_on_route.get(ri) != i:
+                continue  # same route: consecutive pairs only (first in, first out)
+            sep = base + pair_margin.get((i, j), 0.0)
+            if ri == rj:  # in trail: the leader i at least sep ahead at every knot of either (exact between)
+                rows = trail_rows(knots[ri], sep)
+                big = np.maximum(late(i, rows[:, 0]) - early(j, rows[:, 1]), 0.0) + 1.0
+                pairs.append((i, j, -1, [(i, j, rows, True, big)], 0))
+                continue
+            for zi, z in enumerate(geom.zones(ri, rj, sep)):
+                orders = []
+                for first, second, rows in ((i, j, z.first_a), (j, i, z.first_b)):
+                    rows = merge_rows(rows, cfg.row_nm)
+                    rf, rs = int(routes[first]), int(routes[second])
+                    if shared is not None and shared[1][rf, rs] >= 0:  # the shared stretch in trail, at knots
+                        a0, a1, o = (float(x[rf, rs]) for x in shared)
+                        rows = stretch_rows(rows, knots[rf], knots[rs], sep, a0, a1, o)
+                    lf, es = late(first, rows[:, 0]), early(second, rows[:, 1])
+                    if np.all(es >= lf):  # automatic: the second one cannot come near before the first is past
+                        orders = None
+                        break
+                    possible = bool(np.all(late(second, rows[:, 1]) >= early(first, rows[:, 0])))
+                    orders.append((first, second, rows, possible, np.maximum(lf - es, 0.0) + 1.0))
+                if orders is not None:  # fifo: who goes first when the orders are fixed first come, first served
+                    fifo = 0 if early(i, z.a_range[0]) <= early(j, z.b_range[0]) else 1
+                    pairs.append((i, j, zi, orders, fifo))
+        last_on_route[int(routes[j])] = j
+
+    def solve(allow_lost: bool, time_limit: float, fifo: bool = False):
+        rows = _Rows()
+        nvar = nt
+        lost_col = {}
+        if allow_lost:
+            lost_col = {i: nvar + i for i in range(m)}
+            nvar += m
+        ybin, z_col = {}, {}
+        for i, j, zi, orders, first_in in pairs:
+            live = [o for o in orders if o[3]]
+            if allow_lost and not live:
+                live = orders
+            if fifo and len(live) == 2:  # first come, first served: the other order is dropped
+                live = [orders[first_in]]
+            if not live:
+                return None  # an impossible pair: this solve cannot be feasible
+            if allow_lost and (i, j) not in z_col:  # 1 only when both are given up: relaxes the pair's rows
+                z_col[(i, j)] = nvar
+                nvar += 1
+            y = None
+            if len(live) == 2:
+                y = ybin[(i, j, zi)] = nvar
+                nvar += 1
+            for n, (first, second, xy, _, big) in enumerate(live):
+                for (x, yy), mbig in zip(xy, big):
+                    c2, w2 = at(second, yy)
+                    c1, w1 = at(first, x)
+                    cols, vals, lb = c2 + c1, w2 + [-w for w in w1], 0.0
+                    if y is not None:  # order n = 0 when y = 1, n = 1 when y = 0
+                        cols, vals = cols + [y], vals + [-mbig if n == 0 else mbig]
+                        lb = -mbig if n == 0 else 0.0
+                    if allow_lost:
+                        cols, vals = cols + [z_col[(i, j)]], vals + [mbig]
+                    rows.add(cols, vals, lb=lb)
+        if allow_lost:
+            for (i, j), zc in z_col.items():
+                rows.add([zc, lost_col[i]], [1.0, -1.0], ub=0.0)
+                rows.add([zc, lost_col[j]], [1.0, -1.0], ub=0.0)
+        # Transitivity on a route: "a first vs b" implies "a's leader first vs b" (same zone, same separation).
+        def first_expr(p, q, zi):  # "p passes zone zi before q" as (constant, column, coefficient), or None
+            y = ybin.get((min(p, q), max(p, q), zi))
+            return None if y is None else ((0.0, y, 1.0) if p < q else (1.0, y, -1.0))
+
+        leader = {}
+        for i in range(m):
+            leader[i] = next((k for k in range(i - 1, -1, -1) if routes[k] == routes[i]), None)
+        for (i, j, zi) in list(ybin):
+            for a, b in ((i, j), (j, i)):
+                lead = leader[a]
+                if lead is None or routes[b] == routes[a] or (i, j) in pair_margin:
+                    continue
+                ea, el = first_expr(a, b, zi), first_expr(lead, b, zi)
+                if el is None or (min(lead, b), max(lead, b)) in pair_margin:
+                    continue
+                # ea_const + ea_coef * ya <= el_const + el_coef * yl
+                rows.add([ea[1], el[1]], [ea[2], -el[2]], ub=el[0] - ea[0])
+        # Speed between knots, and the pace change between consecutive stretches.
+        kappa = cfg.accel_factor * 3600.0 ** 2 * kin.a / kin.v0 ** 3  # (s/nm) per nm
+        lo, hi = np.full(nvar, -np.inf), np.full(nvar, np.inf)
+        for i in range(m):
+            ks = knots[routes[i]]
+            cols = np.arange(off[i], off[i + 1])
+            lo[cols], hi[cols] = entry_s[i] + kin.t_min(ks), entry_s[i] + kin.t_max(ks)
+            lo[cols[0]] = hi[cols[0]] = entry_s[i]
+            d = np.diff(ks)
+            for k in range(len(d)):
+                rows.add([cols[k + 1], cols[k]], [1.0, -1.0], lb=d[k] * 3600 / kin.v_hi, ub=d[k] * 3600 / kin.v_lo)
+            for k in range(len(d) - 1):
+                lim = kappa * (d[k] + d[k + 1]) / 2
+                rows.add([cols[k + 2], cols[k + 1], cols[k]], [1 / d[k + 1], -1 / d[k + 1] - 1 / d[k], 1 / d[k]],
+                         lb=-lim, ub=lim)
+        integrality = np.zeros(nvar)
+        for v in list(ybin.values()) + list(lost_col.values()):
+            integrality[v], lo[v], hi[v] = 1, 0.0, 1.0
+        for v in z_col.values():
+            lo[v], hi[v] = 0.0, 1.0
+        c = np.zeros(nvar)
+        for i in range(m):  # the time of leaving (the exit, between knots), less the fixed entry
+            cols, w = at(i, geom.end[routes[i]])
+            c[cols] += w
+        for v in lost_col.values():
+            c[v] = LOST_WEIGHT
+        res = milp(c, integrality=integrality, bounds=Bounds(lo, hi),
+                   constraints=[rows.constraint(nvar)] if rows.lb else [],
+                   options={"time_limit": time_limit, "node_limit": cfg.node_limit,
+                            "mip_rel_gap": cfg.mip_gap, "disp": False})
+        return res, len(ybin) + len(lost_col), len(rows.lb), lost_col
+
+    # The MILP; with no incumbent in its time, the orders first come, first served (an LP); then the same
+    # two allowing aircraft to be given up.
+    out, status = None, "infeasible"
+    for allow_lost in (False, True):
+        for fifo in (False, True):
+            res = solve(allow_lost, cfg.time_limit_s, fifo)
+            if res is not None and res[0].x is not None:
+                out = res
+                status = ("fifo" if fifo else "optimal" if res[0].status == 0 else "limit") + (
+                    ", gives up" if allow_lost else "")
+                break
+        if out is not None:
+            break
+    if out is None:  # nothing found: fly the entry speed (the caller's flight shows what that gives)
+        t = [entry_s[i] + knots[routes[i]] * 3600 / kin.v0 for i in range(m)]
+        return Plan([knots[r] for r in routes], t, np.zeros(m, bool), "no plan", time.perf_counter() - t0, 0, 0)
+    res, nbin, nrows, lost_col = out
+    x = res.x
+    lost = np.array([x[lost_col[i]] > 0.5 for i in range(m)]) if lost_col else np.zeros(m, bool)
+    t = [np.maximum.accumulate(x[off[i]:off[i + 1]]) for i in range(m)]
+    return Plan([knots[r] for r in routes], t, lost, status, time.perf_counter() - t0, nbin, nrows)
