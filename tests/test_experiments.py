@@ -12,7 +12,7 @@ import torch
 from atc_torchrl.commands.experiments import job_threads, main
 from atc_torchrl.experiments.budgets import BUDGETS
 from atc_torchrl.experiments.evals import bluesky_installed
-from atc_torchrl.experiments.runner import EXPERIMENTS
+from atc_torchrl.experiments.registry import ALL
 
 # One case and D2MAV-A in the performance table (actions adds D2MAV, transfer C and D): five training jobs
 # One thread per job: pytest runs two files at once on two cores
@@ -33,7 +33,8 @@ def out(tmp_path_factory):
 
 
 def test_all_writes_every_experiment_with_the_papers_figures(out):
-    for name in EXPERIMENTS:
+    assert not (out / "benchmark").exists()  # `all` is the paper's study; the benchmark runs on its own
+    for name in ALL:
         d = out / name
         assert (d / f"{name}.csv").is_file() and (d / f"{name}.md").is_file(), name
         md = (d / f"{name}.md").read_text()
@@ -195,8 +196,9 @@ def test_job_state_done_stale_resumable_and_an_extended_budget(tmp_path):
 def test_list_prints_each_experiment_its_budget_and_progress(out, capsys):
     assert main(["list", *ARGS, "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    for name in EXPERIMENTS:
+    for name in ALL:  # what `all` wrote; the benchmark is listed too, with its budget
         assert f"{name} " in text and str(out / name / f"{name}.md") in text
+    assert "benchmark" in text and "held-out" in text
     assert "budget tiny" in text and "4 jobs (4 done)" in text  # transfer: C, D from scratch, D from C twice
 
 

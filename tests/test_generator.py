@@ -13,7 +13,7 @@ from atc_torchrl.airspace.validity import layout_problems
 from atc_torchrl.airspace.sector import Sector, SectorWarning
 from atc_torchrl.errors import ConfigError
 
-SEEDS = range(200)
+SEEDS = range(64)  # the training pool (the held-out seeds: their own test); 200 seeds measured valid too
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def samples(xy, step=2.0):
     return np.stack([np.interp(s, cum, xy[:, 0]), np.interp(s, cum, xy[:, 1])], axis=1)
 
 
-def test_every_sector_of_200_seeds_is_valid(sectors):
+def test_every_sector_of_the_training_pool_is_valid(sectors):
     for sec in sectors:
         assert 2 <= sec.num_routes <= 6 and not layout_problems(sec), sec.name
         assert ((sec.route_length >= 100) & (sec.route_length <= 300)).all(), sec.name

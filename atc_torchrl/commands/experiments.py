@@ -136,7 +136,7 @@ def main(argv=None) -> int:
             from atc_torchrl.experiments import benchmark
 
             return benchmark.run(opts)
-        names = list(registry.EXPERIMENTS) if args.name == "all" else [args.name]
+        names = list(registry.ALL) if args.name == "all" else [args.name]
         return runner.run(names, opts)
     except Interrupted as exc:  # SIGTERM, or a job's: the line says what every running job kept
         sys.stderr.write(f"interrupted: {INTERRUPTED}\n")

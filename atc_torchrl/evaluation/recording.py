@@ -70,6 +70,8 @@ def record(env, policy) -> Episode:
     """Play one episode of `env` (num_envs = 1, from a fresh reset, to its first end) with `policy`."""
     if env.num_envs != 1:
         raise ValueError("record needs an environment with num_envs = 1")
+    if hasattr(policy, "bind_env"):  # a policy that reads the episode in advance (the oracle), as play() does
+        policy.bind_env(env)
     td = env.reset()
     frames, actions = [_snapshot(env, td)], []
     while not bool(td["done"]):

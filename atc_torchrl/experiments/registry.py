@@ -16,6 +16,8 @@ EXPERIMENTS = {
     "referee": "atc_torchrl.experiments.referee",
     "benchmark": "atc_torchrl.experiments.benchmark",
 }
+# `all`: the paper's study, in this order (the benchmark, beyond the paper and hours long, runs on its own)
+ALL = tuple(name for name in EXPERIMENTS if name != "benchmark")
 COMMANDS = ("all", "list", "ship")  # the command's other names: every experiment, their progress, a policy file
 
 
