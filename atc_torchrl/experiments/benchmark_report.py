@@ -122,6 +122,25 @@ def _series(rows, m, key):
     return out
 
 
+def _label(rows, m) -> str:
+    """The method's name, with its sector count where it has not played every sector of the group yet (its mean
+    is then over fewer sectors than the others')."""
+    full = len({r["sector"] for r in rows})
+    have = [len({r["sector"] for r in rows if r["method"] == m and r["traffic"] == x}) for x in {r["traffic"] for r in rows}]
+    have = [h for h in have if h]
+    return m if min(have, default=full) == full else f"{m} ({min(have)}-{max(have)} of {full} sectors)"
+
+
+def _legend(fig, axes):
+    """One legend for every panel's lines (a method may be missing from a panel)."""
+    seen = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(lab.split(" (")[0], (h, lab))
+    axes[-1].legend([h for h, _ in seen.values()], [lab for _, lab in seen.values()], loc="center left",
+                    bbox_to_anchor=(1.01, 0.5), fontsize=7)
+
+
 def figures(d: Path, rows: list[dict], order: list[str]) -> list[Path]:
     """score_vs_traffic.png (mean over sectors, min–max band) and manoeuvres_vs_score.png, a panel per group."""
     plt = _plt()
@@ -139,11 +158,11 @@ def figures(d: Path, rows: list[dict], order: list[str]) -> list[Path]:
             if s:
                 xs = list(s)
                 c, ls = style[m]
-                ax.plot(xs, [v[0] for v in s.values()], marker="o", ms=3, color=c, ls=ls, label=m)
+                ax.plot(xs, [v[0] for v in s.values()], marker="o", ms=3, color=c, ls=ls, label=_label(mine, m))
                 ax.fill_between(xs, [v[1] for v in s.values()], [v[2] for v in s.values()], color=c, alpha=0.12)
         ax.set(xlabel="traffic (x the paper's arrival rate)", ylabel="score (mean over sectors; band: min–max)",
                title=GROUPS[g])
-    axes[0, -1].legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7)
+    _legend(fig, axes[0])
     out.append(_save(fig, d / "score_vs_traffic.png"))
     fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.5), squeeze=False)
     for ax, g in zip(axes[0], groups):
@@ -153,12 +172,13 @@ def figures(d: Path, rows: list[dict], order: list[str]) -> list[Path]:
             xs = [x for x in man if x in sc]
             if xs:
                 c, ls = style[m]
-                ax.plot([man[x][0] for x in xs], [sc[x][0] for x in xs], marker="o", ms=4, color=c, ls=ls, label=m)
+                ax.plot([man[x][0] for x in xs], [sc[x][0] for x in xs], marker="o", ms=4, color=c, ls=ls,
+                        label=_label(mine, m))
                 for x in xs:
                     ax.annotate(f"{x:g}x", (man[x][0], sc[x][0]), fontsize=6, xytext=(2, 2), textcoords="offset points")
         ax.set(xlabel="speed manoeuvres per aircraft (mean over sectors)", ylabel="score (mean over sectors)",
                title=GROUPS[g])
-    axes[0, -1].legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7)
+    _legend(fig, axes[0])
     out.append(_save(fig, d / "manoeuvres_vs_score.png"))
     return out
 
