@@ -46,7 +46,13 @@ def test_a_range_draws_each_episodes_density_within_it():
     assert env.max_steps >= arrivals(traffic=1)[2].max_steps  # the sparsest episode still fits
 
 
-@pytest.mark.parametrize("bad", ["abc", -1, 0, [3, 1], [0, 2], [1, 2, 3]])
+def test_aircraft_per_hour_per_route_is_the_multiplier_in_the_users_unit():
+    assert EnvConfig(traffic="40/h").traffic == pytest.approx(3.0)  # 1x = 3600 / 270 s = 13.3 an hour
+    assert EnvConfig(traffic=["20/h", 3]).traffic == pytest.approx([1.5, 3.0])
+    assert EnvConfig(traffic="40/h", arrival_min_s=90, arrival_max_s=180).traffic == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("bad", ["abc", "x/h", "-5/h", -1, 0, [3, 1], [0, 2], [1, 2, 3]])
 def test_a_bad_traffic_is_one_config_error_naming_the_fix(bad):
     with pytest.raises(ConfigError, match=r"env.traffic = .*env.traffic=\[1,3\]"):
         EnvConfig(traffic=bad)

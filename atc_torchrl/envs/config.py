@@ -63,7 +63,8 @@ class EnvConfig:
     arrival_min_s: float = 180.0  # per-route inter-arrival time, uniform in [min, max] in whole steps
     arrival_max_s: float = 360.0
     # traffic density as a multiplier of that arrival rate (1 = the paper's, 2 = twice as many aircraft an hour
-    # per route: gaps of 90-180 s); a range [lo, hi] draws each episode's multiplier uniformly in it
+    # per route: gaps of 90-180 s), or aircraft per hour per route ("40/h" = 3x); a range [lo, hi] draws each
+    # episode's multiplier uniformly in it
     traffic: Any = 1.0
     goal_radius_nm: float = 5.0  # an aircraft leaves within this distance of its route end
     los_nm: float = 3.0  # separation minimum
@@ -87,17 +88,30 @@ class EnvConfig:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     bluesky: BlueSkyConfig = field(default_factory=BlueSkyConfig)
 
+    def _per_hour(self, v):
+        """'40/h' (aircraft per hour per route, the user's unit) -> the multiplier of the configured arrival rate."""
+        from atc_torchrl.sim.scenario import per_hour
+
+        if isinstance(v, str) and v.strip().lower().endswith("/h"):
+            return round(float(v.strip()[:-2]) / per_hour(self.arrival_min_s, self.arrival_max_s, 1.0), 9)
+        return v
+
     def _check_traffic(self):
         from atc_torchrl.sim.scenario import traffic_range
 
         try:
+            if isinstance(self.traffic, (list, tuple)):
+                self.traffic = [self._per_hour(v) for v in self.traffic]
+            else:
+                self.traffic = self._per_hour(self.traffic)
             lo, hi = traffic_range(self.traffic)
             ok = all(math.isfinite(x) and x > 0 for x in (lo, hi)) and lo <= hi
         except (TypeError, ValueError):
             ok = False
         if not ok:
             raise ConfigError(f"env.traffic = {self.traffic!r}: give a positive multiplier of the arrival rate "
-                              f"(env.traffic=2: twice the paper's) or a range drawn per episode (env.traffic=[1,3])")
+                              f"(env.traffic=2: twice the paper's), aircraft per hour per route (env.traffic=40/h), "
+                              f"or a range drawn per episode (env.traffic=[1,3])")
         if lo != hi or isinstance(self.traffic, (list, tuple)):
             self.traffic = [lo, hi]
         if round(self.arrival_min_s / hi / self.step_s) < 1:
