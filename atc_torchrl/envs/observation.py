@@ -42,15 +42,14 @@ def pair_terms(sectors, route_o, s_o, pos_o, route_i, s_i, pos_i):
         own_dx = s_own.gather(-1, pick).squeeze(-1) - s_o
         int_dx = s_int.gather(-1, pick).squeeze(-1) - s_i
         crosses = real.any(-1)
-    same = route_o == route_i
+    same, gap = route_o == route_i, s_i - s_o
     if sectors.has_shared:  # both inside the stretch two routes share: in trail, as on one route (a python
         # bool: sectors without a stretch, A to D, keep their graphs and values)
-        trail, gap = trail_terms(sectors, pair, s_o, s_i)
-        own_dx = torch.where(same, s_i - s_o, torch.where(trail, gap, torch.where(crosses, own_dx, 0.0)))
-        same = same | trail
-        return dist, own_dx, torch.where(same | ~crosses, 0.0, int_dx), same, has_ahead & ~same
-    # Same route: the "intersection" is the intruder itself (signed gap, intruder ahead > 0; see features.py).
-    own_dx = torch.where(same, s_i - s_o, torch.where(crosses, own_dx, 0.0))
+        trail, trail_gap = trail_terms(sectors, pair, s_o, s_i)
+        gap, same = torch.where(same, gap, torch.where(trail, trail_gap, gap)), same | trail
+    # Same route (or in trail): the "intersection" is the intruder itself (signed gap, intruder ahead > 0;
+    # see features.py).
+    own_dx = torch.where(same, gap, torch.where(crosses, own_dx, 0.0))
     int_dx = torch.where(same | ~crosses, 0.0, int_dx)
     return dist, own_dx, int_dx, same, has_ahead & ~same
 
