@@ -1,5 +1,5 @@
 """The oracle's plan of one episode: every aircraft's passage times at knots along its route, a mixed-integer
-program solved by HiGHS (scipy.optimize.milp).
+program solved by HiGHS (highspy: oracle/highs.py), from the first-come-first-served plan.
 
 Variables: T[i, k], aircraft i's time (s) at knot k of its route (the entry fixed at its arrival step); the plan
 is linear in between, so the time at any distance is a linear form of two variables. Constraints:
@@ -23,8 +23,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_matrix
+
+from atc_torchrl.oracle import highs
 
 LOST_WEIGHT = 1.0e5  # s of total flight time one aircraft given up is worth: more than any plan's total delay
 
@@ -40,8 +41,8 @@ class PlanConfig:
     knot_nm: float = 15.0  # longest stretch between knots
     row_nm: float = 0.8  # zone staircase rows merged over this much of the first aircraft's path
     node_limit: int = 500  # HiGHS branch-and-bound nodes per solve (deterministic; the incumbent is kept)
-    time_limit_s: float = 10.0  # and a wall-clock safety net (reached only on a loaded machine)
-    mip_gap: float = 1e-3
+    time_limit_s: float = 4.0  # and a wall-clock limit per solve (the incumbent is kept; the only non-determinism)
+    mip_gap: float = 5e-3  # 0.5 %: ~10 s of flight time per aircraft; closing it further costs 2-5x the time
 
 
 @dataclass
@@ -155,9 +156,9 @@ class _Rows:
         self.lb.append(lb)
         self.ub.append(ub)
 
-    def constraint(self, nvar):
+    def matrix(self, nvar):
         a = coo_matrix((self.v, (self.r, self.c)), shape=(len(self.lb), nvar)).tocsr()
-        return LinearConstraint(a, np.array(self.lb), np.array(self.ub))
+        return a, np.array(self.lb, dtype=float), np.array(self.ub, dtype=float)
 
 
 def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, entry_s: np.ndarray,
@@ -176,6 +177,8 @@ def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndar
         ks = knots[routes[i]]
         k = min(max(int(np.searchsorted(ks, s, side="right")) - 1, 0), len(ks) - 2)
         w = min(max(float((s - ks[k]) / (ks[k + 1] - ks[k])), 0.0), 1.0)
+        if w < 1e-9 or w > 1.0 - 1e-9:  # at a knot: one column (no near-zero coefficient for HiGHS to drop)
+            return [off[i] + k + round(w)], [1.0]
         return [off[i] + k, off[i] + k + 1], [1.0 - w, w]
 
     early = lambda i, s: entry_s[i] + kin.t_min(s)  # noqa: E731 (windows: the fastest / slowest arrival at s)
@@ -219,28 +222,29 @@ def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndar
                     pairs.append((i, j, zi, orders, fifo))
         last_on_route[int(routes[j])] = j
 
-    def solve(allow_lost: bool, time_limit: float, fifo: bool = False):
+    def build(allow_lost: bool):
+        """The MILP (allow_lost: aircraft may be given up), and the first-come-first-served values of its
+        order binaries; None when a pair has no possible order."""
         rows = _Rows()
         nvar = nt
         lost_col = {}
         if allow_lost:
             lost_col = {i: nvar + i for i in range(m)}
             nvar += m
-        ybin, z_col = {}, {}
+        ybin, z_col, fifo_y = {}, {}, {}
         for i, j, zi, orders, first_in in pairs:
             live = [o for o in orders if o[3]]
             if allow_lost and not live:
                 live = orders
-            if fifo and len(live) == 2:  # first come, first served: the other order is dropped
-                live = [orders[first_in]]
             if not live:
-                return None  # an impossible pair: this solve cannot be feasible
+                return None  # an impossible pair: this model cannot be feasible
             if allow_lost and (i, j) not in z_col:  # 1 only when both are given up: relaxes the pair's rows
                 z_col[(i, j)] = nvar
                 nvar += 1
             y = None
             if len(live) == 2:
                 y = ybin[(i, j, zi)] = nvar
+                fifo_y[y] = 1.0 if first_in == 0 else 0.0  # order n = 0 when y = 1
                 nvar += 1
             for n, (first, second, xy, _, big) in enumerate(live):
                 for (x, yy), mbig in zip(xy, big):
@@ -301,29 +305,42 @@ def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndar
             c[cols] += w
         for v in lost_col.values():
             c[v] = LOST_WEIGHT
-        res = milp(c, integrality=integrality, bounds=Bounds(lo, hi),
-                   constraints=[rows.constraint(nvar)] if rows.lb else [],
-                   options={"time_limit": time_limit, "node_limit": cfg.node_limit,
-                            "mip_rel_gap": cfg.mip_gap, "disp": False})
-        return res, len(ybin) + len(lost_col), len(rows.lb), lost_col
+        a, row_lb, row_ub = rows.matrix(nvar)
+        return dict(c=c, integrality=integrality, lo=lo, hi=hi, a=a, row_lb=row_lb, row_ub=row_ub,
+                    fifo_y=fifo_y, nbin=len(ybin) + len(lost_col), lost_col=lost_col)
 
-    # The MILP; with no incumbent in its time, the orders first come, first served (an LP); then the same
-    # two allowing aircraft to be given up.
+    def solve(model):
+        """First come, first served at every zone (the order binaries fixed: an LP, or a MILP over the given-up
+        binaries), then the full MILP from that plan: never worse than first come, first served."""
+        lo, hi = model["lo"].copy(), model["hi"].copy()
+        fix = np.array(list(model["fifo_y"].items())).reshape(-1, 2)
+        cols, vals = fix[:, 0].astype(int), fix[:, 1]
+        lo[cols], hi[cols] = vals, vals
+        args = {k: model[k] for k in ("c", "integrality", "a", "row_lb", "row_ub")}
+        opts = dict(time_limit=cfg.time_limit_s, node_limit=cfg.node_limit, gap=cfg.mip_gap)
+        first = highs.solve(lo=lo, hi=hi, **args, **opts)
+        if not len(cols):  # no order to choose: first come, first served is the program
+            return first, first.status
+        best = highs.solve(lo=model["lo"], hi=model["hi"], **args, **opts, start=first.x)
+        if best.x is None:
+            return first, "fifo" if first.x is not None else best.status
+        return best, best.status
+
+    # The MILP from the first-come-first-served plan; then the same allowing aircraft to be given up.
     out, status = None, "infeasible"
     for allow_lost in (False, True):
-        for fifo in (False, True):
-            res = solve(allow_lost, cfg.time_limit_s, fifo)
-            if res is not None and res[0].x is not None:
-                out = res
-                status = ("fifo" if fifo else "optimal" if res[0].status == 0 else "limit") + (
-                    ", gives up" if allow_lost else "")
-                break
-        if out is not None:
+        model = build(allow_lost)
+        if model is None:
+            continue
+        res, st = solve(model)
+        if res.x is not None:
+            out, status = (res, model), st + (", gives up" if allow_lost else "")
             break
     if out is None:  # nothing found: fly the entry speed (the caller's flight shows what that gives)
         t = [entry_s[i] + knots[routes[i]] * 3600 / kin.v0 for i in range(m)]
         return Plan([knots[r] for r in routes], t, np.zeros(m, bool), "no plan", time.perf_counter() - t0, 0, 0)
-    res, nbin, nrows, lost_col = out
+    res, model = out
+    nbin, nrows, lost_col = model["nbin"], model["a"].shape[0], model["lost_col"]
     x = res.x
     lost = np.array([x[lost_col[i]] > 0.5 for i in range(m)]) if lost_col else np.zeros(m, bool)
     t = [np.maximum.accumulate(x[off[i]:off[i + 1]]) for i in range(m)]

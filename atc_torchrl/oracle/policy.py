@@ -33,7 +33,7 @@ class OraclePolicy(TensorDictModuleBase):
     no repair starts; deviation_nm: an aircraft this far off its recorded flight is tracked instead."""
 
     def __init__(self, plan: PlanConfig = PlanConfig(), track: TrackConfig = TrackConfig(), repairs: int = 3,
-                 repair_nm: float = 1.0, budget_s: float = 20.0, deviation_nm: float = 0.05):
+                 repair_nm: float = 1.0, budget_s: float = 10.0, deviation_nm: float = 0.05):
         super().__init__()
         self.in_keys, self.out_keys = [("agents", "mask")], [("agents", "action")]
         self.plan_cfg, self.track_cfg = plan, track
