@@ -108,15 +108,18 @@ def load_model_weights(module: torch.nn.Module, state: dict, path) -> None:
     missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
     shapes = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
     if missing or extra or shapes:
+        fix = "use the same model (model=...) and widths as the run that wrote it"
         if shapes:
             k = shapes[0]
             what = f"{k} is {tuple(state[k].shape)} there, {tuple(own[k].shape)} here"
+            if k.endswith(("own_encoder.0.weight", "int_encoder.0.weight")):  # the observation's widths
+                from atc_torchrl.envs.features import FEATURE_SETS
+
+                fix = ("it reads another observation: use the env.features of the run that wrote it "
+                       f"(widths {', '.join(f'{n}: {o} / {i}' for n, (o, i) in FEATURE_SETS.items())})")
         else:
             what = f"missing {missing[:2]}" if missing else f"unexpected {extra[:2]}"
-        raise ConfigError(
-            f"checkpoint {path}: its network does not match this model config ({what}); "
-            "use the same model (model=...) and widths as the run that wrote it"
-        )
+        raise ConfigError(f"checkpoint {path}: its network does not match this model config ({what}); {fix}")
     module.load_state_dict(state)
 
 

@@ -54,14 +54,21 @@ class ModelConfig:
             _positive("model", name, getattr(self, name), integer=True)
         _positive("model", "attn_dim", self.attn_dim, integer=True, allow_none=True)
 
-    def net_kwargs(self) -> dict:
-        """The constructor arguments of this model's network (the fields its class takes)."""
+    def net_kwargs(self, features: Optional[str] = None) -> dict:
+        """The constructor arguments of this model's network (the fields its class takes), with the input widths
+        of the observation `features` (env.features; None: the run's, which TrainConfig binds here)."""
         import inspect
 
+        from atc_torchrl.envs.features import widths
         from atc_torchrl.models.registry import network
 
         params = inspect.signature(network(self.name).cls.__init__).parameters
-        return {k: v for k, v in asdict(self).items() if k in params}
+        kwargs = {k: v for k, v in asdict(self).items() if k in params}
+        features = features or getattr(self, "_features", "paper")
+        if features != "paper":  # (the paper's widths are the constructors' defaults)
+            own, intr = widths(features)
+            kwargs.update({k: v for k, v in (("own_dim", own), ("int_dim", intr)) if k in params})
+        return kwargs
 
 
 @dataclass
@@ -257,6 +264,7 @@ class TrainConfig:
 
     def __post_init__(self):
         _positive("", "threads", self.threads, integer=True)
+        self.model._features = self.env.features  # the network's input widths follow the observation (net_kwargs)
         check_device(self.device, "device")
         if self.device != "cpu":
             c = self.collector

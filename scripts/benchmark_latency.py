@@ -1,7 +1,7 @@
 """Advisory latency: the time to produce one set of advisories for a sector holding N aircraft.
 
     python scripts/benchmark_latency.py [--aircraft 100] [--case A] [--reps 200] [--checkpoint PATH] [--bf16]
-                                        [--profile]
+                                        [--onnx] [--profile]
 
 One advisory set = the observation of the live traffic (intruder selection and features for every aircraft,
 `ATCEnv.observe`) + a greedy forward of the policy network (D2MAV-A at the paper's widths, or a checkpoint's).
@@ -11,12 +11,14 @@ once. Rows, timed interleaved in one run (rounds of 10 calls each, so a shared m
 - eager:    eager observation + LogitsPolicy (the evaluation policy: TensorDict in and out, eager network);
 - compiled: compiled observation + LogitsPolicy;
 - fast:     compiled observation + models.inference.Advisor (compiled static-shape greedy graph, fp32);
-- fast_bf16 (--bf16): the same under bf16 autocast, with its greedy agreement with fp32.
+- fast_bf16 (--bf16): the same under bf16 autocast, with its greedy agreement with fp32;
+- onnx (--onnx): compiled observation + the network exported to ONNX (atc_torchrl/interop/onnx_export.py,
+  written to <out>/policy.onnx) run by onnxruntime on one thread (OnnxPolicy), the active rows as numpy.
 
-Before timing, the fast path's actions are checked against LogitsPolicy's on --check-steps further held steps
-(each a real observation of ~N aircraft): they must be equal. Reports medians and 90th percentiles of wall
-time and the median CPU time of this thread (what the call costs a dedicated core), the CPU (lscpu's model
-name) and the load average (uptime's) before and after. Prints a table on stderr and the JSON line on stdout
+Before timing, the fast (and onnx) path's actions are checked against LogitsPolicy's on --check-steps further
+held steps (each a real observation of ~N aircraft): they must be equal. Reports medians and 90th percentiles
+of wall time and the median CPU time of this thread (what the call costs a dedicated core), the CPU (lscpu's
+model name) and the load average (uptime's) before and after. Prints a table on stderr and the JSON line on stdout
 (also <out>/result.json, default runs/benchmark_latency/). --profile adds torch.profiler's table of the fast path.
 """
 
@@ -44,6 +46,20 @@ from atc_torchrl.utils.hardware import native_bf16  # noqa: E402
 from atc_torchrl.utils.report import emit_result, setup_logging  # noqa: E402
 
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask")
+
+
+class OnnxAdvisor:
+    """OnnxPolicy with the Advisor's call: the env's [1, M, ...] tensors in, actions [1, M] out (0 on empty slots)."""
+
+    def __init__(self, net, path):
+        from atc_torchrl.interop.onnx_export import export_onnx
+        from atc_torchrl.interop.onnx_policy import OnnxPolicy
+
+        self.policy = OnnxPolicy(export_onnx(net, path), threads=1)
+
+    def __call__(self, observation, intruders, intruder_mask, mask):
+        action = self.policy(*(x[mask].numpy() for x in (observation, intruders, intruder_mask)))
+        return torch.zeros(mask.shape, dtype=torch.long).masked_scatter_(mask, torch.from_numpy(action))
 
 
 def filled_sector(case: str, aircraft: int, compile: bool):
@@ -116,6 +132,7 @@ def main():
     p.add_argument("--reps", type=int, default=200)
     p.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: D2MAV-A, paper widths)")
     p.add_argument("--bf16", action="store_true", help="also time the fast path under bf16 autocast")
+    p.add_argument("--onnx", action="store_true", help="also time the network exported to ONNX (onnxruntime)")
     p.add_argument("--check-steps", type=int, default=40, help="held steps whose actions the fast path must match")
     p.add_argument("--profile", action="store_true", help="print torch.profiler's table of the fast path")
     p.add_argument("--out", default="runs/benchmark_latency")
@@ -136,6 +153,8 @@ def main():
     advisors = {"fast": Advisor(net)}
     if a.bf16:
         advisors["fast_bf16"] = Advisor(net, bf16=True)
+    if a.onnx:
+        advisors["onnx"] = OnnxAdvisor(net, Path(a.out) / "policy.onnx")
 
     eager_env, active = filled_sector(a.case, a.aircraft, compile=False)
     env, _ = filled_sector(a.case, a.aircraft, compile=True)
@@ -188,6 +207,9 @@ def main():
               "threads": 1, "cpu": cpu, "native_bf16": native_bf16(), "cores": os.cpu_count(),
               "load_before": load_before, "load_after": load_after, "checkpoint": a.checkpoint, **rows,
               "speedup_fast_vs_compiled": round(base / rows["fast"]["advisories"]["median_ms"], 3), "target_ms": 1.0}
+    if a.onnx:
+        result["speedup_onnx_vs_fast"] = round(rows["fast"]["advisories"]["median_ms"]
+                                               / rows["onnx"]["advisories"]["median_ms"], 3)
     emit_result(result, a.out)
 
 

@@ -82,4 +82,9 @@ def env_config(source: PolicySource, opts, cfg, overrides: list[str]):
                           f"simulator={entry.simulator} (simulator is {env['simulator']!r})")
     for path, value in (entry.env.items() if entry is not None else ()):
         set_path(env, path, value)
-    return typed(EnvConfig, env)
+    env = typed(EnvConfig, env)
+    trained = source.train_cfg.env.features if source.train_cfg is not None else env.features
+    if env.features != trained:  # the network's input widths and meaning are the observation it trained on
+        raise ConfigError(f"env.features={env.features}: the checkpoint's network reads env.features={trained}; "
+                          f"leave env.features out (or give a checkpoint trained with env.features={env.features})")
+    return env

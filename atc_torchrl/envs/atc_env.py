@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from atc_torchrl.airspace import SectorSet, resolve_case
+from atc_torchrl.envs import advisory as A
 from atc_torchrl.envs import layout
 from atc_torchrl.envs import physics as P
 from atc_torchrl.envs.compiled import OBS_FLAGS, STEP_FLAGS, compiled, flags_in, flags_out
@@ -99,7 +100,8 @@ class ATCEnv(EpisodeResets, EnvBase):
 
     # ----- specs and state ---------------------------------------------------------------------------------
     def _make_specs(self):
-        specs = layout.make_specs(self.num_envs, self.m, self.k, self.device, self.sim.stat_keys)
+        specs = layout.make_specs(self.num_envs, self.m, self.k, self.device, self.sim.stat_keys, self.cfg.features)
+        A.add_specs(self.cfg, specs)  # the advisory levers' keys, when one is on
         for name, spec in specs.items():
             setattr(self, name, spec)
 
@@ -131,7 +133,7 @@ class ATCEnv(EpisodeResets, EnvBase):
         state = TensorDict(saved["state"], batch_size=self.batch_size, device=self.device)
         obs = TensorDict(saved["obs"], device=self.device).auto_batch_size_(batch_dims=2)
         want = self._empty_state()
-        for k in layout.METRIC_STATE:  # a state saved before the metric accumulators: they start at zero
+        for k in layout.METRIC_STATE + layout.ADVISORY_STATE:  # a state saved before them: their empty values
             if k not in state.keys():
                 state.set(k, want[k])
         bad = [k for k in want.keys() if k not in state.keys() or state[k].shape != want[k].shape]
@@ -209,10 +211,12 @@ class ATCEnv(EpisodeResets, EnvBase):
         arrivals."""
         active = st["entered"] & ~st["left"]
         activef = active.to(torch.float32)
-        flown = self.sim.advance(st, action, active)
+        action, adv, target = A.advise(self.cfg, self.dynamics, st, action, active)  # the levers; off: as given
+        flown = (self.sim.advance(st, action, active) if target is None  # target speeds: env.advisory=clearance
+                 else self.sim.advance(st, action, active, target))
         new, extra = P.step(self.sectors, self.cfg, self.max_steps, st, action, active, activef, flown, w,
                             self.dynamics.tas_init, getattr(self.sim, "closest_nm", None))  # BlueSky's 1 s LOS check
-        return flags_out(new), flags_out(extra)
+        return flags_out({**new, **adv}), flags_out(extra)
 
     def precompile(self) -> float:
         """Compile now every graph a step of this batch can use (one per compacted width, WIDTHS and M),
@@ -261,16 +265,16 @@ class ATCEnv(EpisodeResets, EnvBase):
         route, s = st["route"], st["s"]
         if cfg.selection.same_route_max is None and w < self.m:  # few aircraft active: pairs of those only
             own, intruders, maskf, count = encode_compact(self.sectors, route, s, st["v"], st["acc"], pos, activef,
-                                                          cfg.selection, k, cfg.los_nm, w)
+                                                          cfg.selection, k, cfg.los_nm, w, cfg.features)
         else:  # all slots (the authors' same-route cap ranks by distance: on all slots, as it always did, for ties)
             q, dist, own_dx, int_dx, count = qualify(self.sectors, route, s, pos, activef, cfg.selection)
             own, intruders, maskf, _ = encode(self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx,
-                                              int_dx, k, False, cfg.los_nm)
+                                              int_dx, k, False, cfg.los_nm, cfg.features, pos)
         overflow, over = P.intruder_overflow(st, count, k, count_overflow)  # count_overflow: new observations
         return flags_out(dict(
             observation=own, intruders=intruders, intruder_maskf=maskf, mask=active, position=pos,
             **P.done_flags(st["left"], episode_done, truncated), **P.episode_stats(st, overflow),
-            overflow=overflow, over_env=over.any(-1), any_over=over.any(),
+            overflow=overflow, over_env=over.any(-1), any_over=over.any(), **A.observed(cfg, st),
         ))
 
     def _closest_tensors(self, st: dict):
@@ -281,7 +285,7 @@ class ATCEnv(EpisodeResets, EnvBase):
         route, s = st["route"], st["s"]
         q, dist, own_dx, int_dx, _ = qualify(self.sectors, route, s, pos, activef, cfg.selection)
         _, intruders, maskf, _ = encode(self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx, int_dx,
-                                        self.k, True, cfg.los_nm)
+                                        self.k, True, cfg.los_nm, cfg.features, pos)
         return intruders, maskf
 
     def _finish(self, o: dict, reward=None):

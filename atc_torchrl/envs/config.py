@@ -21,6 +21,9 @@ class RewardConfig:
     delta: float = 0.05
     psi: float = 0.001
     radius_nm: float = 10.0
+    # a penalty on each manoeuvre's onset (a non-hold advisory other than the aircraft's last), beside psi on
+    # every non-hold step: change_psi x the manoeuvres play() counts (docs/advisories.md). 0: off (the paper)
+    change_psi: float = 0.0
 
 
 @dataclass
@@ -73,6 +76,9 @@ class EnvConfig:
     los_mode: str = "continuous"
     on_los: str = "remove"  # remove: the aircraft leaves as a failure (authors); continue: it flies on
     max_intruders: int = 20  # K: intruder slots per ownship; the closest K are kept, overflow is counted
+    # the observation (envs/features.py). paper: the paper's (route indices; the reproduction, the shipped
+    # policies); relative: no route index, the encounter in the ownship's frame: the same on every sector
+    features: str = "paper"
     performance: str = "legacy"  # legacy (authors) or openap: see atc_torchrl/sim/dynamics.py
     dynamics: Dict[str, float] = field(default_factory=dict)  # overrides of the performance model's constants
     # torch.compile the pairwise hot path (fuses its elementwise ops into a few kernels). Costs a one-time
@@ -84,6 +90,12 @@ class EnvConfig:
     # trajectories for the same draws; compaction and its synchronisations only pay on the CPU.
     # auto: on for a CUDA device. (The policy follows its input's device: models/policy.py ActiveSlotsNet.)
     sync_free: Any = "auto"
+    # the advisory levers (docs/advisories.md, envs/advisory.py). step: the paper's (decelerate / accelerate fly
+    # toward the envelope's targets for a step, hold keeps the current speed); clearance: a target speed held
+    # until changed (decelerate / accelerate move it advisory_step_kt TAS, hold keeps it)
+    advisory: str = "step"
+    advisory_step_kt: float = 20.0
+    advisory_min_interval_s: float = 0.0  # an aircraft's advisory is kept this long after it changed; 0: off
     reward: RewardConfig = field(default_factory=RewardConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     bluesky: BlueSkyConfig = field(default_factory=BlueSkyConfig)
@@ -155,6 +167,11 @@ class EnvConfig:
         if self.bluesky.resolution != "none" and self.simulator != "bluesky":
             raise ConfigError(f"env.bluesky.resolution = {self.bluesky.resolution!r} is BlueSky's conflict resolution: "
                               "it needs env.simulator=bluesky")
+        from atc_torchrl.envs.features import FEATURE_SETS
+
+        if self.features not in FEATURE_SETS:
+            raise ConfigError(f"env.features = {self.features!r}: choose one of {tuple(FEATURE_SETS)} (paper: the "
+                              "paper's observation; relative: the same meaning on every sector)")
         if self.los_mode not in LOS_MODES:
             raise ConfigError(f"env.los_mode = {self.los_mode!r}: choose one of {LOS_MODES}")
         if self.on_los not in ON_LOS:
@@ -162,6 +179,9 @@ class EnvConfig:
         for name, v in asdict(self.reward).items():
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"env.reward.{name} = {v!r}: must be a non-negative number")
+        from atc_torchrl.envs.advisory import check_config
+
+        check_config(self)
         if self.reward.radius_nm <= 0:
             raise ConfigError(f"env.reward.radius_nm = {self.reward.radius_nm}: must be > 0")
         sel = self.selection

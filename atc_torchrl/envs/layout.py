@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torchrl.data import Categorical, Composite, Unbounded
 
 from atc_torchrl.envs import features as F
+from atc_torchrl.sim.base import HOLD
 
 STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", "intruder_overflow", "steps",
              "sector", "departed", "delay_ds", "tas_change_dkt")
@@ -15,21 +16,27 @@ STAT_KEYS = ("score", "los_aircraft", "los_pairs", "speed_changes", "aircraft", 
 # (goal or removed); delay_ds = the sum over them of (time flown - distance flown at the entry speed), each
 # rounded to 0.1 s; tas_change_dkt = the sum of |TAS change| of every aircraft-step, in 0.1 kt (a work proxy).
 STATE_KEYS = ("sector", "t", "route", "arrival", "s", "v", "acc", "pos", "entered", "left", "los", "success",
-              "los_pairs", "speed_changes", "intruder_overflow", "delay_ds", "tas_change")
+              "los_pairs", "speed_changes", "intruder_overflow", "delay_ds", "tas_change", "prev_action",
+              "advisory_lock", "target_v")
 METRIC_STATE = ("delay_ds", "tas_change")  # accumulators a state saved before them lacks (zero on load)
+# The advisory levers' state (envs/advisory.py; untouched with the levers off), observed as ("agents", key)
+# when one is on. A state saved before them starts from their empty values.
+ADVISORY_STATE = ("prev_action", "advisory_lock", "target_v")
 OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # under "agents", with done, terminated
 _new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
 
 
-def make_specs(e: int, m: int, k: int, dev, sim_stat_keys=()) -> dict:
-    """The observation, action, reward and done specs of E episodes of M slots with K intruder slots."""
+def make_specs(e: int, m: int, k: int, dev, sim_stat_keys=(), features: str = "paper") -> dict:
+    """The observation, action, reward and done specs of E episodes of M slots with K intruder slots, for the
+    feature set `features` (env.features: its widths, features.py)."""
+    own_width, int_width = F.widths(features)
 
     def flag(*shape):
         return Categorical(2, shape=torch.Size(shape), dtype=torch.bool, device=dev)
 
     agents = Composite(
-        observation=Unbounded((e, m, F.OWN_FEATURES), device=dev),
-        intruders=Unbounded((e, m, k, F.INT_FEATURES), device=dev),
+        observation=Unbounded((e, m, own_width), device=dev),
+        intruders=Unbounded((e, m, k, int_width), device=dev),
         intruder_mask=flag(e, m, k),
         mask=flag(e, m),
         position=Unbounded((e, m, 2), device=dev),
@@ -86,6 +93,9 @@ def empty_state(e: int, m: int, dev) -> TensorDict:
         intruder_overflow=z(torch.long),
         delay_ds=z(torch.long),  # sum of the departed aircraft's delays, 0.1 s each (rounded per aircraft)
         tas_change=z(torch.float32),  # sum of |TAS change| over the active aircraft's steps (kt)
+        prev_action=z(torch.long, m) + HOLD,  # the advisory flown last step (HOLD before the first)
+        advisory_lock=z(torch.long, m),  # steps the advisory in force is still kept (env.advisory_min_interval_s)
+        target_v=z(torch.float32, m),  # target TAS (kt) under env.advisory=clearance; 0: none yet
         batch_size=[e],
         device=dev,
     )
@@ -98,7 +108,7 @@ def output(o: dict, sim_stats: dict, bs1: torch.Size, bs2: torch.Size, dev, rewa
     o["intruder_mask"] = o["intruder_maskf"].to(torch.bool)
 
     def build(with_reward):
-        agents = {k: o[k] for k in OBS_KEYS}
+        agents = {k: o[k] for k in OBS_KEYS + ADVISORY_STATE if k in o}  # advisory keys: with a lever on
         agents["done"], agents["terminated"] = o["agent_done"], o["agent_term"]
         if with_reward:
             agents["reward"] = reward

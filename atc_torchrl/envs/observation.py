@@ -8,6 +8,7 @@ from __future__ import annotations
 import torch
 
 from atc_torchrl.envs import features as F
+from atc_torchrl.envs.relative import encounter, relative, tracks
 from atc_torchrl.envs.separation import FAR, compact, expand_rows, pair_valid
 
 
@@ -78,6 +79,19 @@ def pair_geometry(sectors, route, s, pos, active):
                       route.unsqueeze(-2), s.unsqueeze(-2), pos.unsqueeze(-3))
 
 
+def pairwise_relative(sectors, route, s, v, acc, pos, active):
+    """Every (ownship o = row, intruder i = column) pair's env.features=relative features [E, M, M, 17],
+    selected or not (`pos` masked, `active` float): the reference the env's selected entries equal."""
+    dist, own_dx, int_dx, same, _ = pair_geometry(sectors, route, s, pos, active)
+    per = aircraft_features(sectors, route, s, v, acc, active)[..., : F.INT_ROUTE]  # [E, M, 3]
+    e, m = route.shape
+    pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM
+    h = tracks(sectors, route, s)
+    extra = encounter(pos.unsqueeze(-2), h.unsqueeze(-2), v.unsqueeze(-1), pos.unsqueeze(-3), h.unsqueeze(-3),
+                      v.unsqueeze(-2), pair[..., 1], pair[..., 2])
+    return torch.cat([per.unsqueeze(1).expand(e, m, m, 3), same.to(pair.dtype).unsqueeze(-1), pair, extra], -1)
+
+
 def qualify(sectors, route, s, pos, active, sel):
     """Which (ownship, intruder) pairs enter the ownship's state, and the pair features; [E, M, M] each.
 
@@ -145,8 +159,10 @@ def ownship_features(per_aircraft, active, los_nm: float):
     return own * active.unsqueeze(-1)
 
 
-def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, closest: bool, los_nm: float):
-    """Select (pack) and featurise: ownship [E, M, 5], intruders [E, M, K, 7], float mask, slot index."""
+def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, closest: bool, los_nm: float,
+           features: str = "paper", pos=None):
+    """Select (pack) and featurise: ownship [E, M, 5], intruders [E, M, K, 7] (features="relative": 17, from
+    the masked positions `pos`; envs/relative.py), float mask, slot index."""
     index, maskf = pack(q, dist, k, closest)
     per_aircraft = aircraft_features(sectors, route, s, v, acc, active)
     own = ownship_features(per_aircraft, active, los_nm)
@@ -159,12 +175,16 @@ def encode(sectors, route, s, v, acc, active, q, dist, own_dx, int_dx, k: int, c
     pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM  # [E, M, M, 3]
     pair = pair.gather(2, index.unsqueeze(-1).expand(e, m, k, 3))
     intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
+    if features == "relative":  # a python str: the paper's graphs and values stay as they were
+        own, intruders = relative(sectors, own, intruders, maskf, route, s, v, pos, active, index)
     return own, intruders, maskf, index
 
 
-def encode_compact(sectors, route, s, v, acc, pos, active, sel, k: int, los_nm: float, w: int):
+def encode_compact(sectors, route, s, v, acc, pos, active, sel, k: int, los_nm: float, w: int,
+                   features: str = "paper"):
     """qualify + encode(closest=False) over the active aircraft only (`compact`, width w): ownship [E, M, 5],
-    intruders [E, M, K, 7], float mask [E, M, K] and the candidate count of each compacted ownship [E, w].
+    intruders [E, M, K, 7] (or 17: features), float mask [E, M, K] and the candidate count of each compacted
+    ownship [E, w].
 
     Every non-zero entry is bit for bit the one of the full computation (the same pair formula on the same
     aircraft, the same slot order); padding is +0.0 (the full one multiplies slot 0's entries by 0).
@@ -187,4 +207,7 @@ def encode_compact(sectors, route, s, v, acc, pos, active, sel, k: int, los_nm: 
     pair = torch.stack([dist, own_dx, int_dx], -1) / F.DIST_SCALE_NM  # [E, w, w, 3]
     pair = pair.gather(2, index.unsqueeze(-1).expand(e, w, k, 3))
     intruders = torch.cat([gathered, pair], dim=-1) * maskf.unsqueeze(-1)
+    if features == "relative":
+        own, intruders = relative(sectors, own, intruders, maskf, route, s, v, pos, active,
+                                  slot.view(e, w, k), rows=cols)
     return own, expand_rows(intruders, cols, valid, m), expand_rows(maskf, cols, valid, m), count

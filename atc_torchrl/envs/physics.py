@@ -51,11 +51,15 @@ def separation(sectors, cfg, st: dict, s1, p1, active, activef, w: int, closest=
     return d_close, los_now, los_pairs
 
 
-def step_reward(d_close, active, action, los_nm: float, r):
+def step_reward(d_close, active, action, los_nm: float, r, prev=None):
     """R(s) + R(a) of the step for the active aircraft (0 elsewhere), r: RewardConfig -> (reward [E, M],
-    changed [E, M]: the aircraft whose action was a speed change)."""
+    changed [E, M]: the aircraft whose action was a speed change). r.change_psi (off at 0): minus that for
+    each manoeuvre's onset, a non-hold action other than the aircraft's previous one `prev` [E, M] (a
+    return to hold is free: it ends the manoeuvre, as a controller's "reduce to X" implies)."""
     changed = active & (action != HOLD)
     reward = separation_reward(d_close, los_nm, r.alpha, r.delta, r.radius_nm) - r.psi * changed
+    if r.change_psi:
+        reward = reward - r.change_psi * (changed & (action != prev))
     return torch.where(active, reward, 0.0), changed
 
 
@@ -105,7 +109,7 @@ def step(sectors, cfg, max_steps: int, st: dict, action, active, activef, flown,
     the TAS aircraft enter at, kt; closest: the simulator's own pairwise closest approach, or None) -> (the
     new state tensors, the step's extras: reward [E, M, 1], left_now, entering, done and truncated [E, 1])."""
     d_close, los_now, los_pairs = separation(sectors, cfg, st, flown[0], flown[3], active, activef, w, closest)
-    reward, changed = step_reward(d_close, active, action, cfg.los_nm, cfg.reward)
+    reward, changed = step_reward(d_close, active, action, cfg.los_nm, cfg.reward, st.get("prev_action"))
     new, left_now, entering = traffic_update(sectors, cfg, st, flown, active, los_now, changed, los_pairs,
                                              tas_entry)
     episode_done, truncated = episode_end(new["entered"], new["left"], new["t"], max_steps)

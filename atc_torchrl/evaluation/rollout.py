@@ -26,7 +26,8 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
     environment index (the paper's convention for rolling scores). Returns per-episode stats as lists,
     the action counts of active aircraft (decelerate, hold, accelerate), agent-steps and wall time.
     Also per episode, "speed_manoeuvres": runs of one non-hold advisory (decelerate for four steps, then hold,
-    is one manoeuvre: the clearances a controller would give; the environment's speed_changes counts four);
+    is one manoeuvre: the clearances a controller would give; the environment's speed_changes counts four),
+    of the advisories flown (the env's ("agents", "prev_action") where an advisory lever is on: docs/advisories.md);
     None when resumed from a partial evaluation saved before they were counted.
     progress=False: no bar, a log line every PROGRESS_S seconds instead. partial: a PartialEvaluation
     (evaluation/partial.py; one episode stream only) saved after every finished episode and resumed from.
@@ -57,12 +58,14 @@ def play(env, policy, episodes: int, progress: bool = True, desc: str = "episode
         td = policy(td)
         mask = td.get(("agents", "mask"))
         agent_steps += int(mask.sum())
-        action = td.get(("agents", "action"))
+        rng = env.rng.get_state() if partial is not None else None  # the draw of the episode after this one
+        out, td = env.step_and_maybe_reset(td)
+        # the advisories flown: the policy's, unless the env overrode some (env.advisory_min_interval_s)
+        action = out.get(("next", "agents", "prev_action"), None)
+        action = out.get(("agents", "action")) if action is None else action
         actions += torch.bincount(action[mask].flatten().cpu(), minlength=3)
         runs += (mask & (action != HOLD) & (action != prev)).sum(-1).cpu()
         prev = torch.where(mask, action, HOLD)
-        rng = env.rng.get_state() if partial is not None else None  # the draw of the episode after this one
-        out, td = env.step_and_maybe_reset(td)
         ended = out.get(("next", "done")).squeeze(-1).cpu()
         done = ended & (taken < quota)
         taken += done

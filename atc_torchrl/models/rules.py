@@ -50,7 +50,8 @@ class RulesPolicy(TensorDictModuleBase):
         return td
 
     def act(self, own, intr, imask, mask):
-        """observation [..., 5], intruders [..., K, 7], intruder mask [..., K], slot mask [...] -> actions."""
+        """observation [..., 5], intruders [..., K, 7] (or 17: env.features=relative keeps these columns),
+        intruder mask [..., K], slot mask [...] -> actions."""
         v_own = denorm_speed(own[..., OWN_SPEED]).clamp_min(1.0).unsqueeze(-1)  # kt, [..., 1]
         v_int = denorm_speed(intr[..., INT_SPEED]).clamp_min(1.0)  # [..., K]
         own_dx = intr[..., INT_OWN_D_X] * DIST_SCALE_NM  # nm: to the intersection, or the signed same-route gap

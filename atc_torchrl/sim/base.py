@@ -33,8 +33,10 @@ class Simulator(Protocol):
     def start(self, state: TensorDict, idx: torch.Tensor | None) -> None:
         """Episodes `idx` of `state` (None: all) were just drawn: start flying them (aircraft at t = 0)."""
 
-    def advance(self, state: TensorDict, action: torch.Tensor, active: torch.Tensor):
-        """Fly one decision interval with the advisories [E, M] -> (s, v, acc, pos) after it."""
+    def advance(self, state: TensorDict, action: torch.Tensor, active: torch.Tensor, target=None):
+        """Fly one decision interval with the advisories [E, M] -> (s, v, acc, pos) after it. target: each
+        aircraft's target TAS [E, M] (kt), given only under env.advisory=clearance (a non-hold advisory then
+        commands it, a hold none: the clearance stands); None: the advisories' own speeds."""
 
     def update(self, state: TensorDict, left: torch.Tensor, entering: torch.Tensor) -> None:
         """After a step: aircraft that left the sector [E, M] and those that enter it now [E, M]."""

@@ -26,6 +26,7 @@ from atc_torchrl.errors import ConfigError, SimulatorError
 from atc_torchrl.sim.base import HOLD
 from atc_torchrl.sim.dynamics import KT
 from atc_torchrl.sim.scenario_file import PERF_MODELS, Commands, setup_commands, slots_of
+from atc_torchrl.sim.vector import clearance_commands
 
 FAR = 1e9  # no such pair (the env's separation.FAR: sim/ is imported by envs/, not the other way)
 
@@ -93,6 +94,16 @@ def _bluesky(workdir: Path | None = None):
     return bs
 
 
+def attach(owner) -> None:
+    """Make `owner` (a BlueSkySim) fly the BlueSky already running in this process, as the BlueSky plugin
+    does inside BlueSky's own loop (atc_torchrl/bluesky_plugin): no init, no echo capture, no traffic cleared."""
+    import bluesky as bs
+
+    if _STATE["bs"] is None:
+        _STATE["bs"] = bs
+    _STATE["owner"] = owner
+
+
 class BlueSkySim:
     """BlueSky flies the traffic (the `Simulator` protocol of sim/base.py), one episode per process.
 
@@ -106,7 +117,8 @@ class BlueSkySim:
     resolution="mvp_speed" turns BlueSky's MVP conflict resolution on (speed changes only, MVP_COMMANDS)
     and sends no SPD for hold, so a held aircraft flies its last commanded speed with MVP's corrections
     (re-commanding the current CAS would freeze whatever MVP had set); BlueSky's own speed reference,
-    always-hold with it, is the evaluation CLI's policy=mvp.
+    always-hold with it, is the evaluation CLI's policy=mvp. Under env.advisory=clearance a decelerate /
+    accelerate commands the aircraft's new target speed and hold sends nothing (docs/advisories.md).
     """
 
     name, batched, compilable, restorable = "bluesky", False, False, False
@@ -151,16 +163,29 @@ class BlueSkySim:
         self.clear()
         self._create(state, state["entered"])
 
-    def advance(self, state, action, active):
+    def advance(self, state, action, active, target=None):
         slots = slots_of(active)
-        ids = [self.commands.acids[k] for k in slots]
+        self.advise(action, active, target)
+        self._count_commanded(slots, self.fly(self.step_s, track=[self.commands.acids[k] for k in slots]))
+        self.closest_nm = self._closest(slots, state["pos"].shape[1])
+        return self.flown(state, slots)
+
+    def advise(self, action, active, target=None):
+        """Send the step's SPD commands for the advisories [1, M] of the `active` slots (the BlueSky plugin,
+        atc_torchrl/bluesky_plugin, sends its advisories through this too)."""
         # mvp_speed: a held aircraft gets no SPD, which would override the speed MVP gave it
-        advised = slots if self.resolution == "none" else slots_of(active & (action != HOLD))
-        if advised:
+        every = self.resolution == "none" and target is None
+        advised = slots_of(active if every else active & (action != HOLD))
+        if advised and target is not None:  # env.advisory=clearance: a SPD to the new target (TAS -> CAS)
+            self.run(clearance_commands(self.commands, advised, target))
+        elif advised:
             cas_now = self.read([self.commands.acids[k] for k in advised])["cas"].tolist()
             self.run(self.commands.advise(advised, action[0, advised].tolist(), cas_now))
-        self._count_commanded(slots, self.fly(self.step_s, track=ids))
-        self.closest_nm = self._closest(slots, state["pos"].shape[1])
+
+    def flown(self, state, slots):
+        """(s, v, acc, pos) of `state` with the `slots` read from BlueSky's traffic: the position projected
+        into the sector frame and onto the route, TAS, acceleration."""
+        ids = [self.commands.acids[k] for k in slots]
         s, v, pos = state["s"], state["v"], state["pos"]
         s1, v1, acc1, p1 = s.clone(), v.clone(), torch.zeros_like(v), pos.clone()
         if ids:

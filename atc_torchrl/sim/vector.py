@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import torch
 
-from atc_torchrl.sim.base import ACCELERATE, DECELERATE, HOLD  # noqa: F401 (HOLD: re-exported)
+from atc_torchrl.sim.base import ACCELERATE, DECELERATE, HOLD
 from atc_torchrl.sim.dynamics import KT, Dynamics
-from atc_torchrl.sim.scenario_file import Commands, setup_commands, slots_of
+from atc_torchrl.sim.scenario_file import Commands, setup_commands, slots_of, speed_command
 
 
 class VectorKinematics:
@@ -26,12 +26,14 @@ class VectorKinematics:
             pts = torch.tensor(dynamics.rate_profile, dtype=torch.float32)
             self.profile = (pts[:, 0].contiguous(), pts[:, 1] / KT)
 
-    def advance(self, s: torch.Tensor, v: torch.Tensor, action: torch.Tensor, active: torch.Tensor):
+    def advance(self, s: torch.Tensor, v: torch.Tensor, action: torch.Tensor, active: torch.Tensor, target=None):
         """Distance flown (nm), TAS (kt) and acceleration (kt/s) after one step; inactive slots are unchanged.
 
         Hold re-commands the current speed (BlueSky: the current CAS), so the aircraft stops changing speed.
+        target: each aircraft's target TAS [E, M] instead (env.advisory=clearance), flown to at the same rates.
         """
-        target = torch.where(action == DECELERATE, self.tas_dec, torch.where(action == ACCELERATE, self.tas_acc, v))
+        if target is None:
+            target = torch.where(action == DECELERATE, self.tas_dec, torch.where(action == ACCELERATE, self.tas_acc, v))
         if self.profile is not None:
             s1, v1, acc = self._integrate_profile(s, v, target)
             return torch.where(active, s1, s), torch.where(active, v1, v), torch.where(active, acc, 0.0)
@@ -87,13 +89,16 @@ class VectorSim:
             self._check_one(state)
             self.log = [(0.0, c) for c in self._setup + self.commands.create(state, slots_of(state["entered"]))]
 
-    def advance(self, state, action, active):
-        if self.recording:  # the advisories as commands, before flying: hold re-commands the current CAS
+    def advance(self, state, action, active, target=None):
+        if self.recording and target is not None:  # clearances: a SPD to the new target, none for hold
+            t = float(state["t"][0]) * self.step_s
+            self.log += [(t, c) for c in clearance_commands(self.commands, slots_of(active & (action != HOLD)), target)]
+        elif self.recording:  # the advisories as commands, before flying: hold re-commands the current CAS
             slots = slots_of(active)
             t = float(state["t"][0]) * self.step_s
             cas = [self.dynamics.cas(v) for v in state["v"][0, slots].tolist()]
             self.log += [(t, c) for c in self.commands.advise(slots, action[0, slots].tolist(), cas)]
-        s1, v1, acc1 = self.kinematics.advance(state["s"], state["v"], action, active)
+        s1, v1, acc1 = self.kinematics.advance(state["s"], state["v"], action, active, target)
         return s1, v1, acc1, self.sectors.locate(state["route"], s1)
 
     def update(self, state, left, entering):
@@ -108,3 +113,10 @@ class VectorSim:
     def _check_one(state):
         if state.batch_size[0] != 1:
             raise ValueError("recording commands needs an environment with num_envs = 1")
+
+
+def clearance_commands(commands: Commands, slots, target) -> list[str]:
+    """env.advisory=clearance, one episode: a SPD to each of these slots' target TAS [1, M] (as CAS), the
+    commands BlueSky is sent and the fast simulator records (hold sends none: the clearance stands)."""
+    cas = [commands.dynamics.cas(v) for v in target[0, slots].tolist()]
+    return [speed_command(commands.acids[k], c) for k, c in zip(slots, cas)]
