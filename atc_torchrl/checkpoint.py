@@ -115,8 +115,9 @@ def load_model_weights(module: torch.nn.Module, state: dict, path) -> None:
             if k.endswith(("own_encoder.0.weight", "int_encoder.0.weight")):  # the observation's widths
                 from atc_torchrl.envs.features import FEATURE_SETS
 
-                fix = ("it reads another observation: use the env.features of the run that wrote it "
-                       f"(widths {', '.join(f'{n}: {o} / {i}' for n, (o, i) in FEATURE_SETS.items())})")
+                fix = ("it reads another observation: use the env.features and advisory levers of the run that "
+                       f"wrote it (widths {', '.join(f'{n}: {o} / {i}' for n, (o, i) in FEATURE_SETS.items())}; "
+                       "an advisory lever on: 3 ownship columns more)")
         else:
             what = f"missing {missing[:2]}" if missing else f"unexpected {extra[:2]}"
         raise ConfigError(f"checkpoint {path}: its network does not match this model config ({what}); {fix}")

@@ -54,9 +54,10 @@ class ModelConfig:
             _positive("model", name, getattr(self, name), integer=True)
         _positive("model", "attn_dim", self.attn_dim, integer=True, allow_none=True)
 
-    def net_kwargs(self, features: Optional[str] = None) -> dict:
+    def net_kwargs(self, features: Optional[str] = None, advisory: Optional[bool] = None) -> dict:
         """The constructor arguments of this model's network (the fields its class takes), with the input widths
-        of the observation `features` (env.features; None: the run's, which TrainConfig binds here)."""
+        of the observation `features` (env.features) with or without the advisory columns (`advisory`: an
+        advisory lever on); None: the run's, which TrainConfig binds here."""
         import inspect
 
         from atc_torchrl.envs.features import widths
@@ -65,8 +66,9 @@ class ModelConfig:
         params = inspect.signature(network(self.name).cls.__init__).parameters
         kwargs = {k: v for k, v in asdict(self).items() if k in params}
         features = features or getattr(self, "_features", "paper")
-        if features != "paper":  # (the paper's widths are the constructors' defaults)
-            own, intr = widths(features)
+        advisory = getattr(self, "_advisory", False) if advisory is None else advisory
+        if features != "paper" or advisory:  # (the paper's widths are the constructors' defaults)
+            own, intr = widths(features, advisory)
             kwargs.update({k: v for k, v in (("own_dim", own), ("int_dim", intr)) if k in params})
         return kwargs
 
@@ -264,7 +266,10 @@ class TrainConfig:
 
     def __post_init__(self):
         _positive("", "threads", self.threads, integer=True)
+        from atc_torchrl.envs.advisory import enabled
+
         self.model._features = self.env.features  # the network's input widths follow the observation (net_kwargs)
+        self.model._advisory = enabled(self.env)  # ... and its advisory columns (a lever on)
         check_device(self.device, "device")
         if self.device != "cpu":
             c = self.collector

@@ -65,9 +65,12 @@ def test_min_interval_keeps_the_advisory():
     lever = fly(make_env(**TWO, advisory_min_interval_s=36.0), asked)
     ref_env = make_env(**TWO)
     ref = fly(ref_env, flown)
-    for (r1, nxt, _), (r0, ref_nxt, _), a in zip(lever, ref, flown):
+    lock_left = [1.0, 0.5, 0.0] * 2 + [1.0, 0.5]  # the observation's advisory columns: lock left / 2 steps
+    for (r1, nxt, _), (r0, ref_nxt, _), a, left in zip(lever, ref, flown, lock_left):
         assert int(nxt["agents", "prev_action"][0, 0]) == a
-        assert torch.equal(nxt["agents", "observation"], ref_nxt["agents", "observation"])
+        own = nxt["agents", "observation"]
+        assert torch.equal(own[..., :5], ref_nxt["agents", "observation"])  # the paper's columns, then 3 more
+        assert own[0, 0, 5:].tolist() == [a - HOLD, left, 0.0]
         assert torch.equal(r1, r0)  # the flown advisories are rewarded (psi), not the policy's
     assert int(nxt["stats", "speed_changes"]) == int(ref_nxt["stats", "speed_changes"]) == 5
 

@@ -87,4 +87,19 @@ def env_config(source: PolicySource, opts, cfg, overrides: list[str]):
     if env.features != trained:  # the network's input widths and meaning are the observation it trained on
         raise ConfigError(f"env.features={env.features}: the checkpoint's network reads env.features={trained}; "
                           f"leave env.features out (or give a checkpoint trained with env.features={env.features})")
+    if source.train_cfg is not None:
+        check_advisory(env, source.train_cfg.env)
     return env
+
+
+def check_advisory(env, trained) -> None:
+    """A network trained with an advisory lever on reads 3 ownship columns more (the advisory state,
+    envs/advisory.py): the env it plays in must have one on too, and one trained with none on must have none."""
+    from atc_torchrl.envs.advisory import enabled, settings
+
+    if enabled(env) != enabled(trained):
+        raise ConfigError(
+            f"advisory levers {settings(env)}: the checkpoint's network was trained with {settings(trained)} and "
+            f"reads {'the' if enabled(trained) else 'no'} advisory state columns; leave env.advisory, "
+            "env.advisory_min_interval_s and env.reward.change_psi out (the checkpoint's own), or turn "
+            f"{'at least one lever on' if enabled(trained) else 'every lever off'}")

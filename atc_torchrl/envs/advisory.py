@@ -11,8 +11,9 @@ three off (the defaults) nothing here runs and the environment is the paper's, b
 The state keys (layout.ADVISORY_STATE): prev_action [E, M] the advisory each aircraft flew last step (HOLD
 before its first: a slot holds one aircraft, so entry starts from the empty state's HOLD), advisory_lock
 [E, M] the steps it is still kept, target_v [E, M] its target TAS (kt; 0 = none yet: its current speed).
-When a lever is on they are observed as ("agents", key) too: play() counts manoeuvres from the advisories
-flown, and a policy can be given them as features (`features`).
+When a lever is on they are observed as ("agents", key) too (play() counts manoeuvres from the advisories
+flown), and as 3 ownship columns appended to ("agents", "observation") (`with_features`: the policy sees its
+advisory state; the widths: features.widths(..., advisory=True)).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import math
 import torch
 from torchrl.data import Categorical, Unbounded
 
+from atc_torchrl.envs import features as F
 from atc_torchrl.envs.layout import ADVISORY_STATE
 from atc_torchrl.errors import ConfigError
 from atc_torchrl.sim.base import ACCELERATE, DECELERATE, HOLD
@@ -45,6 +47,14 @@ def check_config(cfg) -> None:
 def enabled(cfg) -> bool:
     """Any lever on: the advisory state is updated each step and observed."""
     return cfg.reward.change_psi > 0 or cfg.advisory_min_interval_s > 0 or cfg.advisory == "clearance"
+
+
+def settings(cfg) -> str:
+    """The levers of `cfg` in a message: "(env.advisory=clearance, ...)" or "(all off)"."""
+    on = [f"env.advisory={cfg.advisory}"] if cfg.advisory != "step" else []
+    on += [f"env.advisory_min_interval_s={cfg.advisory_min_interval_s:g}"] if cfg.advisory_min_interval_s > 0 else []
+    on += [f"env.reward.change_psi={cfg.reward.change_psi:g}"] if cfg.reward.change_psi > 0 else []
+    return f"({', '.join(on) or 'all off'})"
 
 
 def lock_steps(cfg) -> int:
@@ -106,11 +116,21 @@ def add_specs(cfg, specs: dict) -> None:
 
 
 def features(prev_action, advisory_lock, target_v, v, n_lock: int, speed_span_kt: float):
-    """Ownship columns for a policy trained with the levers [..., 3]: the advisory in force (-1 decelerate, 0
-    hold, +1 accelerate), the lock left (0 free .. 1 just changed), the target's distance from the current TAS
-    over the speed span (0 before a clearance). To append to ("agents", "observation") where a feature set
-    asks for them (not wired in: envs/features.py decides the observation's columns)."""
+    """The ownship columns of the advisory state [..., 3] (features.OWN_ADVICE, OWN_LOCK, OWN_TARGET_GAP): the
+    advisory in force (-1 decelerate, 0 hold, +1 accelerate), the lock left (0 free .. 1 just changed: the
+    next decision is overridden while > 0), the target's distance from the current TAS over the speed span (0
+    before a clearance)."""
     dev = (prev_action - HOLD).to(v.dtype)
     left = advisory_lock.to(v.dtype) / max(n_lock, 1)
     gap = torch.where(target_v > 0, (target_v - v) / speed_span_kt, torch.zeros_like(v))
     return torch.stack((dev, left, gap), -1)
+
+
+def with_features(cfg, own, st: dict, activef):
+    """The ownship features `own` [E, M, F] with the advisory state's columns appended (zero where inactive),
+    when a lever is on; else `own` itself (the graphs and values of the paper's observation are untouched)."""
+    if not enabled(cfg):
+        return own
+    cols = features(st["prev_action"], st["advisory_lock"], st["target_v"], st["v"], lock_steps(cfg),
+                    F.SPEED_MAX_KT - F.SPEED_MIN_KT)
+    return torch.cat([own, cols * activef.unsqueeze(-1)], -1)

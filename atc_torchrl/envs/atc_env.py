@@ -100,7 +100,8 @@ class ATCEnv(EpisodeResets, EnvBase):
 
     # ----- specs and state ---------------------------------------------------------------------------------
     def _make_specs(self):
-        specs = layout.make_specs(self.num_envs, self.m, self.k, self.device, self.sim.stat_keys, self.cfg.features)
+        specs = layout.make_specs(self.num_envs, self.m, self.k, self.device, self.sim.stat_keys, self.cfg.features,
+                                  A.enabled(self.cfg))
         A.add_specs(self.cfg, specs)  # the advisory levers' keys, when one is on
         for name, spec in specs.items():
             setattr(self, name, spec)
@@ -270,6 +271,7 @@ class ATCEnv(EpisodeResets, EnvBase):
             q, dist, own_dx, int_dx, count = qualify(self.sectors, route, s, pos, activef, cfg.selection)
             own, intruders, maskf, _ = encode(self.sectors, route, s, st["v"], st["acc"], activef, q, dist, own_dx,
                                               int_dx, k, False, cfg.los_nm, cfg.features, pos)
+        own = A.with_features(cfg, own, st, activef)  # a lever on: the advisory state's 3 columns appended
         overflow, over = P.intruder_overflow(st, count, k, count_overflow)  # count_overflow: new observations
         return flags_out(dict(
             observation=own, intruders=intruders, intruder_maskf=maskf, mask=active, position=pos,

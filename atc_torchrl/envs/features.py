@@ -44,10 +44,16 @@ TCPA_CLIP = 2.0  # time to closest approach in [0, 2] (20 min; 0: the pair is al
 
 FEATURE_SETS = {"paper": (OWN_FEATURES, INT_FEATURES), "relative": (OWN_FEATURES, INT_FEATURES_RELATIVE)}
 
+# With an advisory lever on (envs/advisory.py enabled), either set appends these ownship columns (advisory.features)
+OWN_ADVICE, OWN_LOCK, OWN_TARGET_GAP = range(OWN_FEATURES, OWN_FEATURES + 3)  # in force -1/0/+1, lock left, target
+ADVISORY_FEATURES = 3
 
-def widths(features: str) -> tuple[int, int]:
-    """(ownship, intruder) feature widths of a feature set (env.features)."""
-    return FEATURE_SETS[features]
+
+def widths(features: str, advisory: bool = False) -> tuple[int, int]:
+    """(ownship, intruder) feature widths of a feature set (env.features), with the advisory columns when a
+    lever is on (`advisory`: advisory.enabled(env))."""
+    own, intr = FEATURE_SETS[features]
+    return own + (ADVISORY_FEATURES if advisory else 0), intr
 
 
 def denorm_speed(x):

@@ -26,10 +26,10 @@ OBS_KEYS = ("observation", "intruders", "intruder_mask", "mask", "position")  # 
 _new_td = TensorDict._new_unsafe  # the env's own fresh tensors, of the spec's shapes: no per-key validation
 
 
-def make_specs(e: int, m: int, k: int, dev, sim_stat_keys=(), features: str = "paper") -> dict:
+def make_specs(e: int, m: int, k: int, dev, sim_stat_keys=(), features: str = "paper", advisory: bool = False) -> dict:
     """The observation, action, reward and done specs of E episodes of M slots with K intruder slots, for the
-    feature set `features` (env.features: its widths, features.py)."""
-    own_width, int_width = F.widths(features)
+    feature set `features` (env.features: its widths, features.py; `advisory`: a lever on, 3 ownship columns more)."""
+    own_width, int_width = F.widths(features, advisory)
 
     def flag(*shape):
         return Categorical(2, shape=torch.Size(shape), dtype=torch.bool, device=dev)

@@ -38,7 +38,7 @@ class IntruderPolicyNet(nn.Module):
     forward(observation [..., 5], intruders [..., K, 7], intruder_mask [..., K]) ->
     (logits [..., n_actions], value [..., 1]). The leading dims normally end in the aircraft slot dim M.
     own_dim / int_dim: the observation's widths (envs/features.py widths(env.features): 5 / 7 paper, 5 / 17
-    relative; ModelConfig.net_kwargs passes the run's).
+    relative, own_dim + 3 with an advisory lever on; ModelConfig.net_kwargs passes the run's).
     """
 
     def __init__(

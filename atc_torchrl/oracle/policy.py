@@ -47,6 +47,10 @@ class OraclePolicy(TensorDictModuleBase):
             raise ConfigError(f"policy=oracle plans on the vector simulator's kinematics, not {env.sim.name}: "
                               "set env.simulator=vector")
         cfg, dyn = env.cfg, env.dynamics
+        if cfg.advisory != "step" or cfg.advisory_min_interval_s > 0:  # (change_psi only scores: it plans alike)
+            raise ConfigError(f"policy=oracle plans per-step advisories on the exact kinematics, not env.advisory="
+                              f"{cfg.advisory} with env.advisory_min_interval_s={cfg.advisory_min_interval_s:g}: "
+                              "leave env.advisory and env.advisory_min_interval_s out (step, 0)")
         self.env, self.step_s, self.los_nm, self.goal_nm = env, float(cfg.step_s), float(cfg.los_nm), float(cfg.goal_radius_nm)
         self.sectors = env.sectors.to("cpu")
         self.kinematics = VectorKinematics(dyn, cfg.step_s)

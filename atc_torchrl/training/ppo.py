@@ -70,9 +70,14 @@ def add_advantages(batch: TensorDict, body, gamma: float, lmbda: float) -> Tenso
 
 
 def valid_entries(batch: TensorDict) -> TensorDict:
-    """The N agent-steps of active aircraft, flat [N], with advantages normalised over exactly them."""
+    """The N agent-steps of active aircraft, flat [N], with advantages normalised over exactly them. Under
+    env.advisory_min_interval_s the steps whose action the env overrode (advisory_lock > 0 at the decision:
+    the sampled action had no effect) are left out too; GAE ran over them (add_advantages)."""
     agents = batch.get("agents")
-    flat = agents.select(*TRAIN_KEYS, "advantage", "value_target")[agents.get("mask")]
+    mask = agents.get("mask")
+    if "advisory_lock" in agents.keys():  # a lever on (envs/advisory.py); the lock is 0 without an interval
+        mask = mask & (agents.get("advisory_lock") == 0)
+    flat = agents.select(*TRAIN_KEYS, "advantage", "value_target")[mask]
     adv = flat.get("advantage")
     flat.set("advantage", (adv - adv.mean()) / adv.std().clamp(min=1e-6) if adv.numel() > 1 else adv * 0)
     return flat

@@ -220,6 +220,8 @@ class Trainer:
             agent_steps_per_s=agent_steps / dt,
             episodes_per_s=(batch.numel() / dt) / max(1.0, t.mean_steps()),
         )
+        if ("agents", "advisory_lock") in batch.keys(True) and agent_steps:  # steps the env overrode (not trained on)
+            metrics["overridden_fraction"] = float((batch.get(("agents", "advisory_lock"))[mask] > 0).float().mean())
         if len(self.sector_names) > 1:  # a mix (case D): each sector's own rolling score shows where it errs
             metrics.update({f"score_rolling_{name}": v for name, v in
                             zip(self.sector_names, t.rolling_by_sector(len(self.sector_names)))})
