@@ -62,10 +62,12 @@ class OnnxAdvisor:
         return torch.zeros(mask.shape, dtype=torch.long).masked_scatter_(mask, torch.from_numpy(action))
 
 
-def filled_sector(case: str, aircraft: int, compile: bool):
-    """An env (E = 1) whose sector holds all `aircraft` at once: arrivals every step or two, flown on hold."""
+def filled_sector(case: str, aircraft: int, compile: bool, trained: dict | None = None):
+    """An env (E = 1) whose sector holds all `aircraft` at once: arrivals every step or two, flown on hold.
+    trained: the checkpoint's env config, whose observation settings (feature set, advisory levers) it takes."""
+    keys = ("features", "advisory", "advisory_min_interval_s", "advisory_step_kt", "reward")
     env = make_env(case, num_envs=1, aircraft=aircraft, seed=0, arrival_min_s=12.0, arrival_max_s=24.0,
-                   on_los="continue", compile=compile)
+                   on_los="continue", compile=compile, **{k: v for k, v in (trained or {}).items() if k in keys})
     td, hold = env.reset(), ConstantPolicy(1)
     while int(td["agents", "mask"].sum()) < aircraft and not bool(td["done"]):
         td = env.step(hold(td))["next"]
@@ -145,8 +147,16 @@ def main():
     if a.checkpoint:
         from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
 
-        net = network_from_checkpoint(load_checkpoint(a.checkpoint), a.checkpoint)[0]
+        from dataclasses import asdict
+
+        from atc_torchrl.checkpoint import checkpoint_config
+        from atc_torchrl.config import to_train_config
+
+        ckpt = load_checkpoint(a.checkpoint)
+        net = network_from_checkpoint(ckpt, a.checkpoint)[0]
+        trained = asdict(to_train_config(checkpoint_config(ckpt, a.checkpoint)).env)
     else:
+        trained = None
         torch.manual_seed(0)  # the same untrained weights every run (bf16's agreement depends on them)
         net = make_net("d2mav_a").eval()
     policy = LogitsPolicy(net, greedy=True)
@@ -156,8 +166,8 @@ def main():
     if a.onnx:
         advisors["onnx"] = OnnxAdvisor(net, Path(a.out) / "policy.onnx")
 
-    eager_env, active = filled_sector(a.case, a.aircraft, compile=False)
-    env, _ = filled_sector(a.case, a.aircraft, compile=True)
+    eager_env, active = filled_sector(a.case, a.aircraft, compile=False, trained=trained)
+    env, _ = filled_sector(a.case, a.aircraft, compile=True, trained=trained)
     obs = env.observe()
     k_real = int(obs["agents", "intruder_mask"].sum(-1).max())
     tensors = tuple(obs["agents", k] for k in OBS_KEYS)
