@@ -54,6 +54,8 @@ class Bench:
     eval: tuple = ("env.compile=false",)  # extra arguments of every vector task (compile: docs/benchmark.md)
     mvp_eval: tuple = ()  # extra arguments of the BlueSky tasks
     pooled: bool = False  # the held-out sectors as one environment (faster where a step is cheap: a GPU)
+    home: str = NAME  # <out>/evals/<home>/... and <out>/<home>/: the full budget's own, so that it never replays
+    # (and overwrites) the quick budget's cells, whose arguments differ, nor mixes budgets in one report
 
     def describe(self, paper: tuple) -> str:
         a, b = self.heldout
@@ -80,7 +82,7 @@ BENCH = {
     "quick": Bench("quick", (100000, 100019), ("A", "B", "C"), (1, 2, 3), 20, mvp_heldout=(100000,),
                    mvp_paper=("C",), mvp_episodes=10, policies=("d2mav_a_case_D_seed0", "d2mav_a_case_C_seed0")),
     "full": Bench("full", (100000, 100019), ("A", "B", "C"), (1, 2, 3), 200, mvp_heldout=(100000, 100001),
-                  mvp_paper=("C",), mvp_episodes=20),
+                  mvp_paper=("C",), mvp_episodes=20, home="benchmark_full"),
 }
 
 
@@ -194,7 +196,7 @@ def tasks(opts: Options, chosen: bool = False) -> list[Task]:
             for x in b.traffic:
                 argv = (*m.argv, f"case={pool.case}", f"aircraft={b.aircraft}", f"episodes={n}", *envs,
                         f"seed={SEED}", f"env.traffic={x:g}", *extra)
-                label = f"{NAME}/{m.name}/{pool.tag}_{x:g}x"
+                label = f"{b.home}/{m.name}/{pool.tag}_{x:g}x"
                 out.append(Task(m, pool, x, n, Eval(label, argv), sector_names(pool.case)))
     return out
 
@@ -294,8 +296,9 @@ def run(opts: Options) -> int:
 
     evs = [t.ev for t in tasks(opts, chosen=True)]
     _replay_incomplete(opts, tasks(opts, chosen=True))
-    todo = [ev for ev in evs if eval_result(opts.out, ev) is None] if opts.run else []
-    log.info("benchmark: %d evaluations, %d done, %d to run; %s; outputs in %s", len(evs), len(evs) - len(todo),
+    missing = [ev for ev in evs if eval_result(opts.out, ev) is None]
+    todo = missing if opts.run else []  # --report-only plays nothing
+    log.info("benchmark: %d evaluations, %d done, %d to run; %s; outputs in %s", len(evs), len(evs) - len(missing),
              len(todo), bench(opts).describe(paper_cases(opts)), opts.out)
     workers = max(1, min(opts.jobs, len(todo)))
     shares = [Share(f"worker {k + 1}/{workers}", tuple(todo[k::workers])) for k in range(workers)] if todo else []
@@ -312,4 +315,5 @@ def report(opts: Options) -> Path:
 
     ts = tasks(opts)
     b = bench(opts)
-    return write_report(opts, TITLE, b.describe(paper_cases(opts)), b.traffic, b.aircraft, ts, results(opts, ts))
+    return write_report(opts, TITLE, b.describe(paper_cases(opts)), b.traffic, b.aircraft, ts, results(opts, ts),
+                        home=b.home)

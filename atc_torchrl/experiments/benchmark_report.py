@@ -194,9 +194,10 @@ def _pairing(ts: list, results: dict) -> list[str]:
             if len(s) > 1]
 
 
-def write_report(opts, title: str, budget: str, traffic: tuple, aircraft: int, ts: list, results: dict) -> Path:
-    """The CSV, the Markdown and the figures of the tasks `ts` ({label: result} of those done)."""
-    d = folder(opts, NAME)
+def write_report(opts, title: str, budget: str, traffic: tuple, aircraft: int, ts: list, results: dict,
+                 home: str = NAME) -> Path:
+    """The CSV, the Markdown and the figures of the tasks `ts` ({label: result} of those done), in <out>/<home>/."""
+    d = folder(opts, home)
     rows = rows_of(ts, results, aircraft)
     write_csv(d / f"{NAME}.csv", rows or [{"status": "no evaluation done yet"}])
     order = list(dict.fromkeys(label(t.method, m) for t in ts for m in t.method.modes))
@@ -228,7 +229,7 @@ def write_report(opts, title: str, budget: str, traffic: tuple, aircraft: int, t
     if pngs:
         text += ["## Figures", "", *[f"![{p.stem}]({p.name})\n" for p in pngs]]
     text += ["## Commands", "", "```bash", opts.command(NAME), "```", "",
-             "Made of (each one resumable; kept in evals/benchmark/<method>/<sector>_<traffic>x/ with its args.json):",
+             f"Made of (each one resumable; kept in evals/{home}/<method>/<sector>_<traffic>x/ with its args.json):",
              "", "```bash", *[t.ev.command() for t in ts], "```", ""]
     (d / f"{NAME}.md").write_text("\n".join(text))
     return d / f"{NAME}.md"
