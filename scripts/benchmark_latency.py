@@ -145,16 +145,12 @@ def main():
     cpu = cpu_model()
     log.info("%s (native bf16: %s), 1 thread; load average %s", cpu, native_bf16(), load_before)
     if a.checkpoint:
-        from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
-
         from dataclasses import asdict
 
-        from atc_torchrl.checkpoint import checkpoint_config
-        from atc_torchrl.config import to_train_config
+        from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
 
-        ckpt = load_checkpoint(a.checkpoint)
-        net = network_from_checkpoint(ckpt, a.checkpoint)[0]
-        trained = asdict(to_train_config(checkpoint_config(ckpt, a.checkpoint)).env)
+        net, train_cfg = network_from_checkpoint(load_checkpoint(a.checkpoint), a.checkpoint)
+        trained = asdict(train_cfg.env)
     else:
         trained = None
         torch.manual_seed(0)  # the same untrained weights every run (bf16's agreement depends on them)

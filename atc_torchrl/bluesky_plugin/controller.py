@@ -59,10 +59,10 @@ def load_policy(path: str):
                                   f'".[interop]" ({exc})') from None
             _POLICIES[key] = TensorDictPolicy(onnx), onnx.metadata.get("env") or None
         else:
-            from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
             from atc_torchrl.evaluation.rollout import LogitsPolicy
+            from atc_torchrl.interop.policy import load_network
 
-            net, train_cfg = network_from_checkpoint(load_checkpoint(p), p)
+            net, train_cfg = load_network(p)
             _POLICIES[key] = LogitsPolicy(net, greedy=True), asdict(train_cfg.env)
     return _POLICIES[key]
 

@@ -24,10 +24,10 @@ def policy_env(policy: str, case: str | None = None, seed: int | None = None, **
     """The env fields `evaluate checkpoint=policy` plays in (its training env; `case`, `env` on top) and its
     seed (the run's, as evaluate takes it)."""
     from atc_torchrl.bluesky_plugin.controller import resolve_path
-    from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
+    from atc_torchrl.interop.policy import load_network
 
     path = resolve_path(policy)
-    _, train_cfg = network_from_checkpoint(load_checkpoint(path), path)
+    _, train_cfg = load_network(path)
     fields = {**asdict(train_cfg.env), **env}
     if case is not None:
         fields["case"] = case

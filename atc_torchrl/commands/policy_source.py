@@ -83,11 +83,11 @@ def env_config(source: PolicySource, opts, cfg, overrides: list[str]):
     for path, value in (entry.env.items() if entry is not None else ()):
         set_path(env, path, value)
     env = typed(EnvConfig, env)
-    trained = source.train_cfg.env.features if source.train_cfg is not None else env.features
-    if env.features != trained:  # the network's input widths and meaning are the observation it trained on
-        raise ConfigError(f"env.features={env.features}: the checkpoint's network reads env.features={trained}; "
-                          f"leave env.features out (or give a checkpoint trained with env.features={env.features})")
-    if source.train_cfg is not None:
+    if source.train_cfg is not None:  # a network reads the observation it trained on: its widths and meaning
+        trained = source.train_cfg.env.features
+        if env.features != trained:
+            raise ConfigError(f"env.features={env.features}: the checkpoint's network reads env.features={trained}; "
+                              f"leave env.features out (or give a checkpoint trained with env.features={env.features})")
         check_advisory(env, source.train_cfg.env)
     return env
 

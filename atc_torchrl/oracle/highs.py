@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import highspy
 import numpy as np
-from scipy.sparse import csr_matrix
+from scipy.sparse import sparray, spmatrix
 
 _OK = {highspy.HighsModelStatus.kOptimal: "optimal"}
 
@@ -22,7 +22,7 @@ class Result:
     objective: float
 
 
-def solve(c: np.ndarray, integrality: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: csr_matrix,
+def solve(c: np.ndarray, integrality: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: spmatrix | sparray,
           row_lb: np.ndarray, row_ub: np.ndarray, *, time_limit: float, node_limit: int, gap: float,
           start: np.ndarray | None = None) -> Result:
     """min c x over lo <= x <= hi, row_lb <= a x <= row_ub, x integer where integrality is 1; one thread
@@ -41,7 +41,7 @@ def solve(c: np.ndarray, integrality: np.ndarray, lo: np.ndarray, hi: np.ndarray
     lp.col_upper_ = np.where(np.isfinite(hi), hi, inf)
     lp.row_lower_ = np.where(np.isfinite(row_lb), row_lb, -inf)
     lp.row_upper_ = np.where(np.isfinite(row_ub), row_ub, inf)
-    a = a.tocsc()
+    a = a.tocsc()  # a no-op for the planner's matrices, which are built column-wise
     lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
     lp.a_matrix_.start_ = a.indptr.astype(np.int32)
     lp.a_matrix_.index_ = a.indices.astype(np.int32)

@@ -157,7 +157,8 @@ class _Rows:
         self.ub.append(ub)
 
     def matrix(self, nvar):
-        a = coo_matrix((self.v, (self.r, self.c)), shape=(len(self.lb), nvar)).tocsr()
+        """(A, lb, ub), A column-wise: the layout HiGHS takes (highs.solve), built once for both solves."""
+        a = coo_matrix((self.v, (self.r, self.c)), shape=(len(self.lb), nvar)).tocsc()
         return a, np.array(self.lb, dtype=float), np.array(self.ub, dtype=float)
 
 
