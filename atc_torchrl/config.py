@@ -93,6 +93,11 @@ class AlgoConfig:
     # multiplies bf16 in hardware (AMX / AVX512-BF16). Off by default: not shown to learn as fp32 does (RESULTS.md)
     bf16: Any = False
     max_bad_steps: int = 5  # non-finite losses or gradients in a row (each step skipped) before the run stops
+    # ours: kickstarting (training/kickstart.py): "rules" adds kickstart_coef x the cross-entropy of the rule
+    # scheduler's actions, annealed linearly to 0 over this run's first kickstart_episodes episodes
+    kickstart: str = "none"
+    kickstart_coef: float = 1.0
+    kickstart_episodes: int = 2000
 
     def __post_init__(self):
         for name in ("lr", "clip_epsilon", "max_grad_norm"):
@@ -108,6 +113,10 @@ class AlgoConfig:
         _positive("algo", "minibatch_size", self.minibatch_size, integer=True)
         if self.minibatch_size < 2:
             raise ConfigError(f"algo.minibatch_size = {self.minibatch_size}: must be at least 2 agent-steps")
+        if self.kickstart not in ("none", "rules"):
+            raise ConfigError(f"algo.kickstart = {self.kickstart!r}: choose none or rules (the rule scheduler)")
+        _positive("algo", "kickstart_coef", self.kickstart_coef, zero=True)
+        _positive("algo", "kickstart_episodes", self.kickstart_episodes, integer=True)
         if self.bf16 not in (True, False, "auto"):
             raise ConfigError(f"algo.bf16 = {self.bf16!r}: must be true, false or auto")
         if self.critic_loss not in ("l1", "l2", "smooth_l1"):

@@ -13,6 +13,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from atc_torchrl.errors import TrainingDiverged
+from atc_torchrl.training.kickstart import TEACHER_KEY, KickstartPPOLoss, kick_loss
 from atc_torchrl.utils.hardware import use_bf16
 from atc_torchrl.models.policy import (
     ACTION_KEY, INTRUDER_MASK_KEY, INTRUDERS_KEY, LOG_PROB_KEY, MASK_KEY, OBS_KEY, VALUE_KEY,
@@ -23,7 +24,7 @@ TRAIN_KEYS = ["observation", "intruders", "intruder_mask", "mask", "action", "ac
 
 
 def make_loss(actor, critic, algo) -> ClipPPOLoss:
-    loss = ClipPPOLoss(
+    loss = KickstartPPOLoss(  # ClipPPOLoss keeping its last distribution (training/kickstart.py)
         actor,
         critic,
         clip_epsilon=algo.clip_epsilon,
@@ -107,8 +108,9 @@ class FiniteGuard:
 
 
 def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torch.Generator,
-               guard: FiniteGuard | None = None) -> dict:
-    """Epochs of shuffled minibatches over the flat valid entries; returns mean losses and diagnostics."""
+               guard: FiniteGuard | None = None, kick: float = 0.0) -> dict:
+    """Epochs of shuffled minibatches over the flat valid entries; returns mean losses and diagnostics.
+    kick > 0 (with the teacher's actions in flat): the kickstart term, that times its cross-entropy, is added."""
     n = flat.batch_size[0]
     sums: dict[str, float] = {}
     count = 0
@@ -128,6 +130,11 @@ def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torc
             with autocast:
                 out = loss(td)
             total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+            if kick > 0 and TEACHER_KEY in agents.keys():
+                ce, agree = kick_loss(loss, agents)
+                total = total + kick * ce
+                out.set("loss_kickstart", ce.detach())
+                out.set("teacher_agreement", agree)
             optim.zero_grad(set_to_none=True)
             if not bool(torch.isfinite(total.detach())):
                 guard.bad("loss", lr)
@@ -147,7 +154,8 @@ def ppo_update(loss: ClipPPOLoss, optim, flat: TensorDict, algo, generator: torc
                 guard.bad("weight after the step", lr)
                 continue
             guard.good()
-            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
+            for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx",
+                        "loss_kickstart", "teacher_agreement"):
                 if key in out.keys():
                     sums[key] = sums.get(key, 0.0) + float(out[key].detach().float().mean())
             sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)

@@ -44,6 +44,7 @@ from atc_torchrl.training.collect import batches, make_collector, sync_weights
 from atc_torchrl.training.episodes import EpisodeTracker
 from atc_torchrl.training.final import FinalEvaluation, LearningCurve
 from atc_torchrl.training.hooks import Hook
+from atc_torchrl.training.kickstart import add_teacher_actions, kick_coef
 from atc_torchrl.training.loggers import make_loggers
 from atc_torchrl.training.ppo import FiniteGuard, add_advantages, make_loss, ppo_update, valid_entries
 from atc_torchrl.training.selection import NO_BEST, BestModel
@@ -197,10 +198,16 @@ class Trainer:
 
     def advantages(self, batch):
         add_advantages(batch, self.body, self.cfg.algo.gamma, self.cfg.algo.gae_lambda)
-        return valid_entries(batch)
+        flat = valid_entries(batch)
+        if kick_coef(self.cfg.algo, self.tracker.episodes) > 0:  # the teacher's actions (training/kickstart.py)
+            add_teacher_actions(flat, self.cfg.algo.kickstart)
+        return flat
 
     def update(self, flat):
-        metrics = ppo_update(self.loss, self.optim, flat, self.cfg.algo, self.gen, self.guard)
+        kick = kick_coef(self.cfg.algo, self.tracker.episodes)
+        metrics = ppo_update(self.loss, self.optim, flat, self.cfg.algo, self.gen, self.guard, kick=kick)
+        if kick > 0:
+            metrics["kickstart_coef"] = kick
         if not self.stopping:  # no more batches, no weights to send
             sync_weights(self.collector, self.failure_file)  # a dead worker fails here, not hangs
         return metrics
