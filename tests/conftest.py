@@ -1,5 +1,7 @@
 """Shared test settings and session fixtures: one thread (the machine has two shared cores; small tensors gain
-nothing from more), and the one tiny trained checkpoint that the evaluation, replay and fault tests share."""
+nothing from more), put back after every test; idle OpenMP threads that sleep; `-n 2 --dist loadfile` handing
+out the slowest files first; and the one tiny trained checkpoint that the evaluation, replay and fault tests
+share."""
 
 import logging
 import os
@@ -7,8 +9,15 @@ import shutil
 from pathlib import Path
 
 import pytest
-import torch
-from filelock import FileLock
+
+# Idle OpenMP threads sleep instead of spinning (read when torch loads libgomp: before `import torch`; spawned
+# children inherit it). A test that runs torch with 2 threads (experiments --threads 2, or its default for
+# --jobs 1) shares the 2 cores with the other xdist worker: spinning, a 1-iteration tiny job took 12 s, not 3.
+# It changes no result, only how idle threads wait.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+from filelock import FileLock  # noqa: E402
 
 torch.set_num_threads(1)
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # check_env_specs logs a success line at INFO
@@ -32,6 +41,48 @@ def compose_config(overrides) -> dict:
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         return OmegaConf.to_container(compose("config", overrides=list(overrides)), resolve=True)
+
+
+# Rough seconds of the slowest files (2-core AMD EPYC, nothing else running; test_inference with a cold compile
+# cache, as on a new clone). `-n 2 --dist loadfile` hands each worker whole files, by default those with the
+# most tests first: a slow file of few tests (test_learning: 1, test_inference: 7) came last, the other worker
+# idle. The longest first packs both workers to within seconds. Unlisted files follow in xdist's order; a stale
+# figure only packs less well.
+FILE_SECONDS = {
+    "test_bluesky.py": 65, "test_evaluate.py": 44, "test_inference.py": 40, "test_experiments.py": 36,
+    "test_faults_signals.py": 36, "test_training.py": 33, "test_sweeps.py": 22, "test_pool.py": 20,
+    "test_replay.py": 20, "test_benchmark.py": 18, "test_faults_inprocess.py": 17, "test_learning.py": 11,
+    "test_env_episodes.py": 11, "test_env_properties.py": 8, "test_scripted.py": 8, "test_advisory_levers.py": 7,
+}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """--dist loadfile, its files handed out longest first (FILE_SECONDS); None: xdist's own scheduler."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class LongestFirst(LoadFileScheduling):
+        def _assign_work_unit(self, node):
+            queue = getattr(self, "workqueue", None)  # xdist's internals: where they differ, its own order
+            if not getattr(self, "_sorted", False) and isinstance(queue, dict):  # the first assignment
+                self._sorted = True
+                units = sorted(self.workqueue.items(), key=lambda u: -FILE_SECONDS.get(Path(u[0]).name, 0))
+                self.workqueue.clear()
+                self.workqueue.update(units)  # a stable sort: ties keep xdist's order
+            super()._assign_work_unit(node)
+
+    return LongestFirst(config, log)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Each test leaves torch at one thread: train() keeps its run's `threads` (experiments' jobs: 2), and
+    the tests that followed in that worker ran with 2 threads (test_device's collection test 7x slower)."""
+    yield
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
