@@ -80,7 +80,9 @@ BENCH = {
                   policies=False, pooled=True),
     # a first look on this 2-core CPU in about an hour: the generalist (case D) and the case-C D2MAV-A only
     "quick": Bench("quick", (100000, 100019), ("A", "B", "C"), (1, 2, 3), 20, mvp_heldout=(100000,),
-                   mvp_paper=("C",), mvp_episodes=10, policies=("d2mav_a_case_D_seed0", "d2mav_a_case_C_seed0")),
+                   mvp_paper=("C",), mvp_episodes=10,
+                   policies=("d2mav_a_case_D_seed0", "d2mav_a_case_C_seed0", "d2mav_a_generalist_clear_s0",
+                             "d2mav_a_generalist_kick_s0")),
     "full": Bench("full", (100000, 100019), ("A", "B", "C"), (1, 2, 3), 200, mvp_heldout=(100000, 100001),
                   mvp_paper=("C",), mvp_episodes=20, home="benchmark_full"),
 }

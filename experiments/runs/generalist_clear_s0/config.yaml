@@ -89,5 +89,5 @@ checkpoint:
 seed: 0
 threads: 1
 device: cpu
-resume: null
+resume: experiments/runs/generalist_clear_s0/checkpoints/last.pt
 init_from: null
