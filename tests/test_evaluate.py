@@ -357,7 +357,10 @@ def test_every_shipped_policy_loads_and_acts(path):
     payload = load_checkpoint(path)
     net, cfg = network_from_checkpoint(payload, path)
     assert not {"optim", "rng", "env"} & set(payload)  # shipped: weights, config and record only
-    env = make_env(cfg.env.case, num_envs=2, aircraft=4, compile=False, seed=0)
+    e = cfg.env  # its observation: the features and advisory levers it was trained with
+    env = make_env(e.case, num_envs=2, aircraft=4, compile=False, seed=0, features=e.features, advisory=e.advisory,
+                   advisory_step_kt=e.advisory_step_kt, advisory_min_interval_s=e.advisory_min_interval_s,
+                   reward={"change_psi": e.reward.change_psi})
     td = LogitsPolicy(net.eval(), greedy=True)(env.reset())
     action = td.get(("agents", "action"))
     assert action.shape == td.get(("agents", "mask")).shape and int(action.max()) <= 2
