@@ -1,6 +1,7 @@
 """The oracle (atc_torchrl/oracle/): its plan keeps the speed envelope and the separation, flown it loses no
-aircraft where holding does, a density no plan can separate gives up the fewest aircraft, and it is
-deterministic. Tiny episodes (a few aircraft, no compile): a few seconds."""
+aircraft where holding does, a density no plan can separate gives up the fewest aircraft (and no follower
+overtakes a kept aircraft past them), a repair keeps the plan's decisions, and it is deterministic. Tiny
+episodes (a few aircraft, no compile): a few seconds."""
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from atc_torchrl.models.baselines import ConstantPolicy
 from atc_torchrl.models.registry import SCRIPTED
 from atc_torchrl.oracle import OraclePolicy
 from atc_torchrl.oracle.planner import plan_episode
+from atc_torchrl.oracle.solve import overtakes
 
 
 def _bound(env, **kw):
@@ -70,6 +72,29 @@ def test_impossible_density_gives_up_the_fewest():
                         np.array([0.0, 12.0, 0.0]))
     assert "gives up" in plan.status
     assert plan.lost.tolist() == [True, True, False]
+
+
+def test_overtaking_past_given_up_aircraft_is_found_and_constrained():
+    """The program keeps consecutive aircraft of a route in trail; past a given-up pair (its rows relaxed) a
+    follower could run through a kept leader: overtakes() finds such pairs, which then get in-trail rows."""
+    env = make_env(case="A", num_envs=1, aircraft=3, compile=False)
+    policy = _bound(env)
+    ks = [np.array([0.0, 100.0])] * 3
+    kt = [np.array([0.0, 1000.0]), np.array([10.0, 900.0]), np.array([20.0, 500.0])]  # 2 overtakes 1 and 0
+    routes, end = np.zeros(3, dtype=int), policy.geom.end
+    assert overtakes(ks, kt, routes, np.array([False, True, True]), end, 3.0) == [(0, 2)]  # (1, 2): both lost
+    assert overtakes(ks, kt, routes, np.array([True, True, True]), end, 3.0) == []
+    args = (policy.geom, policy.kin, policy.plan_cfg, env.cfg.los_nm, routes, np.array([0.0, 100.0, 200.0]))
+    assert plan_episode(*args, {(0, 2): 0.0}).rows > plan_episode(*args).rows
+
+
+def test_repair_keeps_the_decisions():
+    env = make_env(case="A", num_envs=1, aircraft=3, compile=False)
+    policy = _bound(env)
+    args = (policy.geom, policy.kin, policy.plan_cfg, env.cfg.los_nm, np.array([0, 0, 1]), np.array([0.0, 12.0, 0.0]))
+    plan = plan_episode(*args)
+    again = plan_episode(*args, {(0, 2): 1.0}, plan)
+    assert again.status == "repaired, gives up" and again.lost.tolist() == plan.lost.tolist()
 
 
 def test_deterministic_and_bound_to_the_env():

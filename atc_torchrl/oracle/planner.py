@@ -1,5 +1,5 @@
 """The oracle's plan of one episode: every aircraft's passage times at knots along its route, a mixed-integer
-program solved by HiGHS (highspy: oracle/highs.py), from the first-come-first-served plan.
+program solved by HiGHS (highspy: oracle/highs.py; how, oracle/solve.py).
 
 Variables: T[i, k], aircraft i's time (s) at knot k of its route (the entry fixed at its arrival step); the plan
 is linear in between, so the time at any distance is a linear form of two variables. Constraints:
@@ -11,9 +11,10 @@ is linear in between, so the time at any distance is a linear form of two variab
   a binary with big-M terms otherwise; pairs whose time windows rule out an order (or make it automatic) get
   no binary. Transitivity cuts: on one route, a follower never passes a zone before an aircraft its leader
   gave way to.
-Objective: the total time flown (the least delay) plus LOST_WEIGHT per aircraft given up: a first solve has
-none; if it is infeasible (or finds nothing in its time limit), a second one lets aircraft be given up (a
+Objective: the total time flown (the least delay) plus LOST_WEIGHT per aircraft given up: a first program has
+none; if it is infeasible (or nothing is found in its time limit), a second one lets aircraft be given up (a
 binary each; a pair's constraints relax only when both are given up, as a loss of separation takes two).
+A repair (the caller's flight lost separation) keeps the previous plan's decisions but for the pairs concerned.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 
-from atc_torchrl.oracle import highs
+from atc_torchrl.oracle import solve
 
 LOST_WEIGHT = 1.0e5  # s of total flight time one aircraft given up is worth: more than any plan's total delay
+TRAIL_ROUNDS = 3  # plans of one call at most, adding the in-trail rows a plan with give-ups overtook
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,18 @@ class PlanConfig:
     knot_nm: float = 15.0  # longest stretch between knots
     row_nm: float = 0.8  # zone staircase rows merged over this much of the first aircraft's path
     node_limit: int = 500  # HiGHS branch-and-bound nodes per solve (deterministic; the incumbent is kept)
-    time_limit_s: float = 4.0  # and a wall-clock limit per solve (the incumbent is kept; the only non-determinism)
+    time_limit_s: float = 4.0  # and a CPU-time limit per solve (the incumbent is kept; the only non-determinism)
     mip_gap: float = 5e-3  # 0.5 %: ~10 s of flight time per aircraft; closing it further costs 2-5x the time
+    # with aircraft given up (solve.py): the count's search, the rolling horizon where it is not proven, the
+    # orders freed from a plan; all CPU seconds (highs.py)
+    count_time_s: float = 2.0  # the fewest given up (its objective is a count: HiGHS stops once it proves it)
+    count_more_s: float = 1.0  # and from the better of it and the windows' plan, where it was not proven
+    count_node_limit: int = 20000
+    window_min_lost: int = 5  # the windows run where the count gives up this many or more (fewer: seldom better)
+    window: int = 15  # new aircraft a window
+    window_ahead: int = 5  # and the later ones planned with them, decided again by the next window
+    window_time_s: float = 0.8  # per window
+    polish_time_s: float = 1.0  # the orders free (the give-ups fixed) from a plan; a repair's solve
 
 
 @dataclass
@@ -56,6 +68,9 @@ class Plan:
     solve_s: float
     binaries: int
     rows: int
+    decisions: dict | None = None  # {"lost": [M] (None: no give-ups), "orders": {(i, j, zone): 0/1}, "proven":
+    # no plan keeps every aircraft}: what a repair keeps (solve.repair)
+    margins: dict | None = None  # the pair margins it was planned with (the caller's and solve.overtakes')
 
 
 class Kin:
@@ -163,11 +178,31 @@ class _Rows:
 
 
 def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, entry_s: np.ndarray,
-                 pair_margin: dict | None = None) -> Plan:
+                 pair_margin: dict | None = None, previous: Plan | None = None) -> Plan:
     """Plan one episode: `routes` [M] global route per slot (arrival order), `entry_s` [M] entry times (s).
-    pair_margin: extra separation (nm) for slot pairs (i, j) that a previous plan's flight found too close."""
+    pair_margin: extra separation (nm) for slot pairs (i, j) that a previous plan's flight found too close
+    (a pair of one route that is not consecutive gets in-trail rows); previous: that plan, whose give-ups and
+    orders a repair keeps where they still fit (solve.py). A plan that gives up aircraft and overtakes in trail
+    past them (solve.overtakes) is planned again with those pairs' rows (plan.margins has them)."""
     t0 = time.perf_counter()
-    pair_margin = pair_margin or {}
+    margins = dict(pair_margin or {})
+    for _ in range(TRAIL_ROUNDS):
+        plan = _plan(geom, kin, cfg, los_nm, routes, entry_s, margins, previous)
+        if not plan.lost.any():
+            break
+        extra = [p for p in solve.overtakes(plan.knots_s, plan.knots_t, routes, plan.lost, geom.end,
+                                            los_nm + cfg.margin_nm - 0.05) if p not in margins]
+        if not extra:
+            break
+        margins.update(dict.fromkeys(extra, 0.0))
+        previous = plan
+    plan.solve_s, plan.margins = time.perf_counter() - t0, margins
+    return plan
+
+
+def _plan(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, entry_s: np.ndarray,
+          pair_margin: dict, previous: Plan | None) -> Plan:
+    t0 = time.perf_counter()
     m = len(routes)
     base = los_nm + cfg.margin_nm
     knots = route_knots(geom, sorted(set(routes.tolist())), base, cfg.knot_nm, kin.ramp_knots())
@@ -196,8 +231,8 @@ def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndar
     for j in range(m):
         for i in range(j):
             ri, rj = int(routes[i]), int(routes[j])
-            if ri == rj and last_on_route.get(ri) != i:
-                continue  # same route: consecutive pairs only (first in, first out)
+            if ri == rj and last_on_route.get(ri) != i and (i, j) not in pair_margin:
+                continue  # same route: consecutive pairs only (first in, first out; others where a plan overtook)
             sep = base + pair_margin.get((i, j), 0.0)
             if ri == rj:  # in trail: the leader i at least sep ahead at every knot of either (exact between)
                 rows = trail_rows(knots[ri], sep)
@@ -307,33 +342,34 @@ def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndar
         for v in lost_col.values():
             c[v] = LOST_WEIGHT
         a, row_lb, row_ub = rows.matrix(nvar)
+        keyed = {v: k[:2] for k, v in ybin.items()} | {v: k for k, v in z_col.items()}
+        keyed.update({v: (i,) for i, v in lost_col.items()})
+        col_owner, row_owner = solve.owners(nvar, [np.arange(off[i], off[i + 1]) for i in range(m)], keyed,
+                                            np.asarray(rows.r, dtype=int), np.asarray(rows.c, dtype=int), a.shape[0])
         return dict(c=c, integrality=integrality, lo=lo, hi=hi, a=a, row_lb=row_lb, row_ub=row_ub,
-                    fifo_y=fifo_y, nbin=len(ybin) + len(lost_col), lost_col=lost_col)
+                    fifo_y=fifo_y, nbin=len(ybin) + len(lost_col), lost_col=lost_col, ykeys=ybin,
+                    col_owner=col_owner, row_owner=row_owner)
 
-    def solve(model):
-        """First come, first served at every zone (the order binaries fixed: an LP, or a MILP over the given-up
-        binaries), then the full MILP from that plan: never worse than first come, first served."""
-        lo, hi = model["lo"].copy(), model["hi"].copy()
-        fix = np.array(list(model["fifo_y"].items())).reshape(-1, 2)
-        cols, vals = fix[:, 0].astype(int), fix[:, 1]
-        lo[cols], hi[cols] = vals, vals
-        args = {k: model[k] for k in ("c", "integrality", "a", "row_lb", "row_ub")}
-        opts = dict(time_limit=cfg.time_limit_s, node_limit=cfg.node_limit, gap=cfg.mip_gap)
-        first = highs.solve(lo=lo, hi=hi, **args, **opts)
-        if not len(cols):  # no order to choose: first come, first served is the program
-            return first, first.status
-        best = highs.solve(lo=model["lo"], hi=model["hi"], **args, **opts, start=first.x)
-        if best.x is None:
-            return first, "fifo" if first.x is not None else best.status
-        return best, best.status
-
-    # The MILP from the first-come-first-served plan; then the same allowing aircraft to be given up.
-    out, status = None, "infeasible"
+    # A repair keeps the previous plan's decisions where they fit, but those of the aircraft whose margins
+    # changed; else the MILP from the first-come-first-served plan, then the one with give-ups (solve.py).
+    kept = None
+    if previous is not None and previous.decisions is not None:
+        changed = [p for p, v in pair_margin.items() if (previous.margins or {}).get(p) != v]
+        kept = dict(previous.decisions, free={i for p in changed for i in p})
+    out, status, proven = None, "infeasible", False
     for allow_lost in (False, True):
+        if not allow_lost and kept is not None and kept["proven"]:
+            continue  # proven infeasible without give-ups: more separation cannot help
         model = build(allow_lost)
         if model is None:
+            proven = proven or not allow_lost
             continue
-        res, st = solve(model)
+        res = None
+        if kept is not None and (kept["lost"] is not None) == allow_lost:
+            res, st = solve.repair(model, cfg, kept), "repaired"
+        if res is None:
+            res, st = solve.given_up(model, m, cfg) if allow_lost else solve.first_come(model, cfg)
+        proven = proven or (not allow_lost and res.x is None and st == "infeasible")
         if res.x is not None:
             out, status = (res, model), st + (", gives up" if allow_lost else "")
             break
@@ -345,4 +381,6 @@ def plan_episode(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndar
     x = res.x
     lost = np.array([x[lost_col[i]] > 0.5 for i in range(m)]) if lost_col else np.zeros(m, bool)
     t = [np.maximum.accumulate(x[off[i]:off[i + 1]]) for i in range(m)]
-    return Plan([knots[r] for r in routes], t, lost, status, time.perf_counter() - t0, nbin, nrows)
+    decisions = dict(lost=lost.astype(float) if lost_col else None, orders={k: float(round(x[v])) for k, v in
+                     model["ykeys"].items()}, proven=proven or (kept is not None and kept["proven"]))
+    return Plan([knots[r] for r in routes], t, lost, status, time.perf_counter() - t0, nbin, nrows, decisions)

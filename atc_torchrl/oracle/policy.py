@@ -29,7 +29,7 @@ class OraclePolicy(TensorDictModuleBase):
     """Centralised offline planner (docs/oracle.md); needs `bind_env(env)` before the first reset.
 
     plan / track: PlanConfig / TrackConfig; repairs: re-plans after a flight with a loss of separation, each
-    adding repair_nm to the separation of the pairs concerned; budget_s: planning time per episode after which
+    adding repair_nm to the separation of the pairs concerned; budget_s: planning CPU time per episode after which
     no repair starts; deviation_nm: an aircraft this far off its recorded flight is tracked instead."""
 
     def __init__(self, plan: PlanConfig = PlanConfig(), track: TrackConfig = TrackConfig(), repairs: int = 3,
@@ -101,7 +101,7 @@ class OraclePolicy(TensorDictModuleBase):
     def plan_one(self, route: torch.Tensor, arrival: torch.Tensor):
         """Plan and check one episode (global routes and arrival steps [M]) -> (the flight to replay, its
         padded knots, a record: solve time, status, binaries, rows, repairs, the flight's and hold's scores)."""
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         steps = self.actions.shape[1]
         fly_ = lambda plan: fly(self.sectors, self.kinematics, self.v0, route, arrival, self.step_s,  # noqa: E731
                                 self.los_nm, self.goal_nm, steps, plan, self.track_cfg)
@@ -109,7 +109,7 @@ class OraclePolicy(TensorDictModuleBase):
         routes, entry = route.numpy(), arrival.numpy().astype(float) * self.step_s
         margins, solve_s, tries, plan = {}, 0.0, 0, None
         for tries in range(1, self.repairs + 2):
-            plan = plan_episode(self.geom, self.kin, self.plan_cfg, self.los_nm, routes, entry, margins)
+            plan = plan_episode(self.geom, self.kin, self.plan_cfg, self.los_nm, routes, entry, margins, plan)
             solve_s += plan.solve_s
             k = max(len(s) for s in plan.knots_s) + 1
             knots = knot_tensors(plan.knots_s, plan.knots_t, k)
@@ -117,8 +117,9 @@ class OraclePolicy(TensorDictModuleBase):
             if best is None or (flight.score, -flight.flight_time) > (best.score, -best.flight_time):
                 best, best_knots, best_plan = flight, knots, plan
             bad = [(i, j) for i, j in flight.los_pairs if not (plan.lost[i] and plan.lost[j])]
-            if not bad or (tries > 1 and time.perf_counter() - t0 > self.budget_s):  # one repair at least
+            if not bad or (tries > 1 and time.process_time() - cpu0 > self.budget_s):  # one repair at least
                 break
+            margins = dict(plan.margins)  # with the in-trail pairs the planner added
             for p in bad:
                 margins[p] = margins.get(p, 0.0) + self.repair_nm
         if best.score < len(routes):  # always-hold as a candidate: flown only when the plan lost aircraft
@@ -131,5 +132,6 @@ class OraclePolicy(TensorDictModuleBase):
                       binaries=(best_plan or plan).binaries, rows=(best_plan or plan).rows,
                       given_up=int((best_plan or plan).lost.sum()), score=best.score,
                       hold_score=None if hold is None else hold.score,
-                      used="plan" if best_plan is not None else "hold", wall_s=round(time.perf_counter() - t0, 3))
+                      used="plan" if best_plan is not None else "hold", wall_s=round(time.perf_counter() - t0, 3),
+                      cpu_s=round(time.process_time() - cpu0, 3))
         return best, best_knots, record
