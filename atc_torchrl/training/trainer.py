@@ -55,7 +55,6 @@ from atc_torchrl.utils.seeding import derive_seed
 log = logging.getLogger("atc_torchrl")
 
 
-
 class Trainer:
     def __init__(self, cfg, run_dir: str | Path, hooks: Iterable[Hook] = ()):
         self.cfg: TrainConfig = to_train_config(cfg)
@@ -198,10 +197,9 @@ class Trainer:
 
     def advantages(self, batch):
         add_advantages(batch, self.body, self.cfg.algo.gamma, self.cfg.algo.gae_lambda)
-        flat = valid_entries(batch)
-        if kick_coef(self.cfg.algo, self.tracker.episodes) > 0:  # the teacher's actions (training/kickstart.py)
-            add_teacher_actions(flat, self.cfg.algo.kickstart)
-        return flat
+        flat = valid_entries(batch)  # with the teacher's actions while kickstarting (training/kickstart.py)
+        kicking = kick_coef(self.cfg.algo, self.tracker.episodes) > 0
+        return add_teacher_actions(flat, self.cfg.algo.kickstart) if kicking else flat
 
     def update(self, flat):
         kick = kick_coef(self.cfg.algo, self.tracker.episodes)
