@@ -98,6 +98,13 @@ class AlgoConfig:
     kickstart: str = "none"
     kickstart_coef: float = 1.0
     kickstart_episodes: int = 2000
+    # ours: imitation of the oracle before PPO (training/imitation.py): imitation_episodes oracle-flown episodes,
+    # then imitation_rounds - 1 DAgger rounds as many (the network flies, the oracle labels), on imitation_envs
+    # envs side by side, each round followed by imitation_epochs epochs of fitting; 0 episodes = off
+    imitation_episodes: int = 0
+    imitation_rounds: int = 1
+    imitation_epochs: int = 10
+    imitation_envs: int = 16
 
     def __post_init__(self):
         for name in ("lr", "clip_epsilon", "max_grad_norm"):
@@ -117,6 +124,9 @@ class AlgoConfig:
             raise ConfigError(f"algo.kickstart = {self.kickstart!r}: choose none or rules (the rule scheduler)")
         _positive("algo", "kickstart_coef", self.kickstart_coef, zero=True)
         _positive("algo", "kickstart_episodes", self.kickstart_episodes, integer=True)
+        _positive("algo", "imitation_episodes", self.imitation_episodes, integer=True, zero=True)
+        for name in ("imitation_rounds", "imitation_epochs", "imitation_envs"):
+            _positive("algo", name, getattr(self, name), integer=True)
         if self.bf16 not in (True, False, "auto"):
             raise ConfigError(f"algo.bf16 = {self.bf16!r}: must be true, false or auto")
         if self.critic_loss not in ("l1", "l2", "smooth_l1"):

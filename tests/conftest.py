@@ -52,7 +52,7 @@ FILE_SECONDS = {
     "test_bluesky.py": 65, "test_evaluate.py": 44, "test_inference.py": 40, "test_experiments.py": 36,
     "test_faults_signals.py": 36, "test_training.py": 33, "test_sweeps.py": 22, "test_pool.py": 20,
     "test_replay.py": 20, "test_benchmark.py": 18, "test_faults_inprocess.py": 17, "test_learning.py": 11,
-    "test_env_episodes.py": 11, "test_env_properties.py": 8, "test_scripted.py": 8, "test_advisory_levers.py": 7,
+    "test_env_episodes.py": 11, "test_imitation.py": 9, "test_env_properties.py": 8, "test_scripted.py": 8, "test_advisory_levers.py": 7,
 }
 
 

@@ -370,3 +370,12 @@ def test_sector_figure_command(tmp_path, capsys):
     assert wide[0] > 2.5 * one[0] and Image.open(tmp_path / "abc.png").size == wide  # three panels each
     assert main([str(tmp_path / "e.png"), "E"]) == 2
     assert "unknown case 'E'" in capsys.readouterr().err and not (tmp_path / "e.png").exists()
+
+
+def test_evaluate_names_the_arguments_of_a_train_preset():
+    from atc_torchrl.commands.evaluate_config import EvalConfig
+
+    with pytest.raises(ConfigError, match=r"case=generalist is a train.py preset.*case=generated env.traffic=\[1,3\] "
+                                          r"env.features=relative"):
+        EvalConfig(policy="rules", case="generalist")
+    assert EvalConfig(policy="rules", case="generated").case == "generated"  # a sector name passes

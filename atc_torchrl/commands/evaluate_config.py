@@ -40,6 +40,7 @@ class EvalConfig:
 
     def __post_init__(self):
         check_policy_source(self, ("episodes", "num_envs", "workers", "threads"))
+        _check_not_a_train_preset(self.case)
         check_device(self.device, "device")
         if self.mode not in MODE_CHOICES:
             raise ConfigError(f"mode = {self.mode!r}: choose one of {list(MODE_CHOICES)}")
@@ -59,6 +60,23 @@ class EvalConfig:
         if self.policy is not None:
             return ["scripted"]
         return list(MODES) if self.mode == "both" else [self.mode]
+
+
+def _check_not_a_train_preset(case: Optional[str]):
+    """train.py's +case=NAME presets that are more than a sector (conf/case/generalist.yaml: sectors, traffic and
+    features) are not evaluate's case=; one error spells out the evaluate arguments that play the same."""
+    from atc_torchrl.airspace.catalog import case_names
+    from atc_torchrl.commands.app import CONF
+
+    preset = CONF / "case" / f"{case}.yaml"
+    if case is None or case in case_names() or not preset.is_file():
+        return
+    import yaml
+
+    env = (yaml.safe_load(preset.read_text()) or {}).get("env", {})
+    args = " ".join(f"env.{k}={v}".replace(" ", "") if k != "case" else f"case={v}" for k, v in env.items())
+    raise ConfigError(f"case={case} is a train.py preset (conf/case/{case}.yaml), not a sector: evaluate its "
+                      f"episodes with {args} (a checkpoint brings its own env.features)")
 
 
 ConfigStore.instance().store(name="base_eval", node=EvalConfig)

@@ -44,6 +44,7 @@ from atc_torchrl.training.collect import batches, make_collector, sync_weights
 from atc_torchrl.training.episodes import EpisodeTracker
 from atc_torchrl.training.final import FinalEvaluation, LearningCurve
 from atc_torchrl.training.hooks import Hook
+from atc_torchrl.training.imitation import pretrain
 from atc_torchrl.training.kickstart import add_teacher_actions, kick_coef
 from atc_torchrl.training.loggers import make_loggers
 from atc_torchrl.training.ppo import FiniteGuard, add_advantages, make_loss, ppo_update, valid_entries
@@ -62,7 +63,6 @@ class Trainer:
         self.hooks = [*hooks, BestModel(self.cfg.checkpoint, self.cfg.convergence.window), LearningCurve(),
                       FinalEvaluation()]  # the given hooks first: they see best.pt written by the checkpoint phase
         self.phase: str | None = None
-        cfg = self.cfg
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.ckpt_dir.mkdir(parents=True, exist_ok=True)  # before any work: a bad folder fails now
         self._log_file = logging.FileHandler(self.run_dir / "train.log")  # the run's log, beside its results
@@ -113,9 +113,10 @@ class Trainer:
     def _load_start(self) -> dict | None:
         cfg = self.cfg
         if cfg.init_from:
-            init = load_checkpoint(cfg.init_from)
-            load_model_weights(self.loss, init["loss"], cfg.init_from)
+            load_model_weights(self.loss, load_checkpoint(cfg.init_from)["loss"], cfg.init_from)
             log.info("initialised the network from %s", cfg.init_from)
+        if cfg.algo.imitation_episodes and not cfg.resume:  # the oracle's advisories first (training/imitation.py)
+            pretrain(self.loss, cfg, self.run_dir)
         if not cfg.resume:
             return None
         ck = load_checkpoint(cfg.resume)
@@ -248,10 +249,9 @@ class Trainer:
 
     def checkpoint(self, final: bool = False):
         """The hooks' files (best.pt), then last.pt every checkpoint.every iterations and at the end."""
-        every = self.cfg.checkpoint.every
         for h in self.hooks:
             h.on_checkpoint(self)
-        if final or (every > 0 and self.counters["iteration"] % every == 0):
+        if final or (self.cfg.checkpoint.every > 0 and self.counters["iteration"] % self.cfg.checkpoint.every == 0):
             save_checkpoint(self.ckpt_dir / "last.pt", self.payload())
             self.saved["last.pt"] = self.counters["iteration"]
 
