@@ -94,10 +94,12 @@ class AlgoConfig:
     bf16: Any = False
     max_bad_steps: int = 5  # non-finite losses or gradients in a row (each step skipped) before the run stops
     # ours: kickstarting (training/kickstart.py): "rules" adds kickstart_coef x the cross-entropy of the rule
-    # scheduler's actions, annealed linearly to 0 over this run's first kickstart_episodes episodes
+    # scheduler's actions ("imitation": of the network imitation trained), annealed linearly to kickstart_final
+    # over this run's first kickstart_episodes episodes
     kickstart: str = "none"
     kickstart_coef: float = 1.0
     kickstart_episodes: int = 2000
+    kickstart_final: float = 0.0
     # ours: imitation of the oracle before PPO (training/imitation.py): imitation_episodes oracle-flown episodes,
     # then imitation_rounds - 1 DAgger rounds as many (the network flies, the oracle labels), on imitation_envs
     # envs side by side, each round followed by imitation_epochs epochs of fitting; 0 episodes = off
@@ -120,9 +122,14 @@ class AlgoConfig:
         _positive("algo", "minibatch_size", self.minibatch_size, integer=True)
         if self.minibatch_size < 2:
             raise ConfigError(f"algo.minibatch_size = {self.minibatch_size}: must be at least 2 agent-steps")
-        if self.kickstart not in ("none", "rules"):
-            raise ConfigError(f"algo.kickstart = {self.kickstart!r}: choose none or rules (the rule scheduler)")
+        if self.kickstart not in ("none", "rules", "imitation"):
+            raise ConfigError(f"algo.kickstart = {self.kickstart!r}: choose none, rules (the rule scheduler) or "
+                              "imitation (the network imitation of the oracle trained)")
+        if self.kickstart == "imitation" and not self.imitation_episodes:
+            raise ConfigError("algo.kickstart=imitation pulls towards the network that imitation of the oracle "
+                              "trains at the run's start: set algo.imitation_episodes too (e.g. 200)")
         _positive("algo", "kickstart_coef", self.kickstart_coef, zero=True)
+        _positive("algo", "kickstart_final", self.kickstart_final, zero=True)
         _positive("algo", "kickstart_episodes", self.kickstart_episodes, integer=True)
         _positive("algo", "imitation_episodes", self.imitation_episodes, integer=True, zero=True)
         for name in ("imitation_rounds", "imitation_epochs", "imitation_envs"):

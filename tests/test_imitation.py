@@ -1,22 +1,25 @@
 """Imitation of the oracle (training/imitation.py): returns are cut at each slot's episode end, the labels are
 the oracle's advisories (its tracker's where the student flies off its plan), fitting pulls the network to them
-and the critic to the returns, and pretrain() leaves weights that evaluate as a checkpoint."""
+and the critic to the returns, and pretrain() leaves weights that evaluate as a checkpoint and teach as the kickstart's "imitation"."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from atc_torchrl import make_env
 from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
 from atc_torchrl.config import to_train_config
+from atc_torchrl.errors import ConfigError
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.models.baselines import ConstantPolicy
 from atc_torchrl.oracle.policy import OraclePolicy
 from atc_torchrl.sim.base import HOLD
 from atc_torchrl.training.imitation import LABEL, RETURN, discounted_returns, fit, gather, pretrain
+from atc_torchrl.training.kickstart import TEACHER_KEY, add_teacher_actions
 from atc_torchrl.training.ppo import make_loss
 
-ENV = dict(case="generated", aircraft=6, traffic=2, features="relative", compile=False)
+ENV = dict(case="generated", aircraft=5, traffic=2, features="relative", compile=False)
 
 
 def test_discounted_returns_stop_at_each_slots_episode_end():
@@ -56,3 +59,10 @@ def test_pretrain_saves_weights_that_load_as_a_checkpoint(tmp_path):
     net, saved = network_from_checkpoint(load_checkpoint(path), path)
     assert saved.algo.imitation_episodes == 2
     assert any(not torch.equal(before[k], v) for k, v in loss.state_dict().items())
+    # the kickstart teacher "imitation" is that network's greedy action on the same entries
+    flat = gather(make_env(num_envs=1, seed=4, **ENV), OraclePolicy(), 1, 0.99)[:200]
+    add_teacher_actions(flat, "imitation", tmp_path)
+    logits = net(flat["observation"], flat["intruders"], flat["intruder_mask"].bool())[0]
+    assert torch.equal(flat[TEACHER_KEY], logits.argmax(-1))
+    with pytest.raises(ConfigError, match="imitation.pt is missing"):
+        add_teacher_actions(flat, "imitation", tmp_path / "elsewhere")

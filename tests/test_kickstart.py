@@ -75,7 +75,11 @@ def test_the_weight_anneals_to_zero_and_a_bad_teacher_is_one_error():
     algo = AlgoConfig(kickstart="rules", kickstart_coef=2.0, kickstart_episodes=100)
     assert [kick_coef(algo, e) for e in (0, 50, 100, 400)] == [2.0, 1.0, 0.0, 0.0]
     assert kick_coef(AlgoConfig(), 0) == 0.0  # off by default
-    with pytest.raises(ConfigError, match="algo.kickstart = 'teacher'.*choose none or rules"):
+    floor = AlgoConfig(kickstart="rules", kickstart_coef=1.0, kickstart_final=0.2, kickstart_episodes=100)
+    assert [round(kick_coef(floor, e), 6) for e in (0, 50, 100, 400)] == [1.0, 0.6, 0.2, 0.2]  # kept at the floor
+    with pytest.raises(ConfigError, match="algo.kickstart = 'teacher'.*choose none, rules.*or imitation"):
         AlgoConfig(kickstart="teacher")
+    with pytest.raises(ConfigError, match="kickstart=imitation.*set algo.imitation_episodes"):
+        AlgoConfig(kickstart="imitation")
     with pytest.raises(ConfigError, match="kickstart_episodes"):
         AlgoConfig(kickstart="rules", kickstart_episodes=0)

@@ -139,7 +139,7 @@ def pretrain(loss, cfg, run_dir) -> dict:
     from atc_torchrl.oracle.policy import OraclePolicy
 
     algo, actor = cfg.algo, loss.actor_network
-    env_cfg = dataclasses.asdict(cfg.env)
+    env_cfg = {**dataclasses.asdict(cfg.env), "compile": False}  # episodes of a few envs: compiling costs more
     gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "imitation/minibatches"))
     data, report = None, {}
     for r in range(algo.imitation_rounds):

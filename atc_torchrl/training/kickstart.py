@@ -1,23 +1,31 @@
 """Kickstarting (Schmitt et al., 2018): a cross-entropy term that pulls the policy towards a teacher's action on
 the states the policy itself visits (so the teacher is asked where the student goes, as in DAgger), weighted by
-a coefficient annealed linearly from `algo.kickstart_coef` to 0 over `algo.kickstart_episodes` of this run.
+a coefficient annealed linearly from `algo.kickstart_coef` to `algo.kickstart_final` (0: off) over
+`algo.kickstart_episodes` of this run, and kept there.
 
-The teacher is the rule-based scheduler (models/rules.py): it reads the same observation columns under the
-paper's and the relative features, so the learned controller starts from the rule's few, safe advisories and
-PPO then improves on it where the rule fails (dense traffic, merges), its reward's psi keeping the advisories
-few. The teacher's actions are computed once per batch on the flat valid entries (training/ppo.py).
+The teachers: "rules", the rule-based scheduler (models/rules.py), which reads the same observation columns
+under the paper's and the relative features, so the learned controller starts from the rule's few, safe
+advisories and PPO then improves on it where the rule fails (dense traffic, merges), its reward's psi keeping
+the advisories few; "imitation", the network that imitation of the oracle trained at this run's start
+(training/imitation.py, <run>/checkpoints/imitation.pt), its greedy action: PPO improves on the oracle's
+student without forgetting it at once. The teacher's actions are computed once per batch on the flat valid
+entries (training/ppo.py).
 """
 
 from __future__ import annotations
+
+import functools
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torchrl.objectives import ClipPPOLoss
 
+from atc_torchrl.errors import ConfigError
 from atc_torchrl.models.rules import RulesPolicy
 
 TEACHER_KEY = "teacher_action"
-TEACHERS = ("none", "rules")
+TEACHERS = ("none", "rules", "imitation")
 
 
 class KickstartPPOLoss(ClipPPOLoss):
@@ -36,17 +44,34 @@ def kick_coef(algo, episodes: int) -> float:
     """The kickstart term's weight after `episodes` episodes of this run (0 without a teacher)."""
     if algo.kickstart == "none" or algo.kickstart_coef == 0:
         return 0.0
-    return float(algo.kickstart_coef * max(0.0, 1.0 - episodes / algo.kickstart_episodes))
+    left = max(0.0, 1.0 - episodes / algo.kickstart_episodes)
+    return float(algo.kickstart_final + (algo.kickstart_coef - algo.kickstart_final) * left)
+
+
+@functools.lru_cache(maxsize=2)
+def _imitation_net(path: str):
+    from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
+
+    return network_from_checkpoint(load_checkpoint(path), path)[0]
 
 
 @torch.no_grad()
-def add_teacher_actions(flat: TensorDict, teacher: str) -> TensorDict:
-    """The teacher's action for every flat valid entry [N] (all of them active aircraft)."""
-    if teacher != "rules":
-        raise ValueError(f"unknown kickstart teacher {teacher!r}")
+def add_teacher_actions(flat: TensorDict, teacher: str, run_dir=None) -> TensorDict:
+    """The teacher's action for every flat valid entry [N] (all of them active aircraft); run_dir: the run's
+    folder, whose checkpoints/imitation.pt is the "imitation" teacher."""
     own, intr, imask = flat.get("observation"), flat.get("intruders"), flat.get("intruder_mask").bool()
-    mask = torch.ones(own.shape[:-1], dtype=torch.bool, device=own.device)
-    flat.set(TEACHER_KEY, RulesPolicy().act(own, intr, imask, mask))
+    if teacher == "rules":
+        mask = torch.ones(own.shape[:-1], dtype=torch.bool, device=own.device)
+        flat.set(TEACHER_KEY, RulesPolicy().act(own, intr, imask, mask))
+    elif teacher == "imitation":
+        path = Path(run_dir) / "checkpoints" / "imitation.pt"
+        if not path.is_file():
+            raise ConfigError(f"algo.kickstart=imitation: {path} is missing; it is written when a run starts with "
+                              "algo.imitation_episodes > 0 (keep it beside a run's last.pt to resume)")
+        net = _imitation_net(str(path)).to(own.device)
+        flat.set(TEACHER_KEY, net(own, intr, imask)[0].argmax(-1))
+    else:
+        raise ValueError(f"unknown kickstart teacher {teacher!r}")
     return flat
 
 

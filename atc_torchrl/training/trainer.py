@@ -200,7 +200,7 @@ class Trainer:
         add_advantages(batch, self.body, self.cfg.algo.gamma, self.cfg.algo.gae_lambda)
         flat = valid_entries(batch)  # with the teacher's actions while kickstarting (training/kickstart.py)
         kicking = kick_coef(self.cfg.algo, self.tracker.episodes) > 0
-        return add_teacher_actions(flat, self.cfg.algo.kickstart) if kicking else flat
+        return add_teacher_actions(flat, self.cfg.algo.kickstart, self.run_dir) if kicking else flat
 
     def update(self, flat):
         kick = kick_coef(self.cfg.algo, self.tracker.episodes)
