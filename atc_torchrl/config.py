@@ -125,9 +125,6 @@ class AlgoConfig:
         if self.kickstart not in ("none", "rules", "imitation"):
             raise ConfigError(f"algo.kickstart = {self.kickstart!r}: choose none, rules (the rule scheduler) or "
                               "imitation (the network imitation of the oracle trained)")
-        if self.kickstart == "imitation" and not self.imitation_episodes:
-            raise ConfigError("algo.kickstart=imitation pulls towards the network that imitation of the oracle "
-                              "trains at the run's start: set algo.imitation_episodes too (e.g. 200)")
         _positive("algo", "kickstart_coef", self.kickstart_coef, zero=True)
         _positive("algo", "kickstart_final", self.kickstart_final, zero=True)
         _positive("algo", "kickstart_episodes", self.kickstart_episodes, integer=True)
@@ -309,6 +306,9 @@ class TrainConfig:
                                   "use device=cpu (or env.simulator=vector)")
         if self.resume and self.init_from:
             raise ConfigError("resume and init_from are both set: resume continues a run, init_from starts a new one")
+        if self.algo.kickstart == "imitation" and not (self.algo.imitation_episodes or self.init_from or self.resume):
+            raise ConfigError("algo.kickstart=imitation pulls towards the network the run starts from: set "
+                              "algo.imitation_episodes (e.g. 200: imitation of the oracle trains it) or init_from=")
         epw = self.collector.envs_per_process
         if self.env.simulator == "bluesky" and epw != 1:
             c = self.collector

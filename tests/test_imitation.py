@@ -15,7 +15,9 @@ from atc_torchrl.models import make_actor_critic
 from atc_torchrl.models.baselines import ConstantPolicy
 from atc_torchrl.oracle.policy import OraclePolicy
 from atc_torchrl.sim.base import HOLD
-from atc_torchrl.training.imitation import LABEL, RETURN, discounted_returns, fit, gather, pretrain
+from atc_torchrl.training.imitation import (
+    LABEL, RETURN, discounted_returns, fit, gather, pretrain, start_network,
+)
 from atc_torchrl.training.kickstart import TEACHER_KEY, add_teacher_actions
 from atc_torchrl.training.ppo import make_loss
 
@@ -66,3 +68,12 @@ def test_pretrain_saves_weights_that_load_as_a_checkpoint(tmp_path):
     assert torch.equal(flat[TEACHER_KEY], logits.argmax(-1))
     with pytest.raises(ConfigError, match="imitation.pt is missing"):
         add_teacher_actions(flat, "imitation", tmp_path / "elsewhere")
+
+
+def test_a_run_from_init_from_weights_keeps_them_as_the_imitation_teacher(tmp_path):
+    cfg = to_train_config({"env": ENV, "algo": {"kickstart": "imitation"}, "init_from": "x.pt"})
+    loss = make_loss(*make_actor_critic(cfg.model.name, **cfg.model.net_kwargs()), cfg.algo)
+    start_network(loss, cfg, tmp_path)  # (the Trainer has loaded init_from's weights into loss before)
+    saved = load_checkpoint(tmp_path / "checkpoints" / "imitation.pt")
+    assert saved["imitation"] == {"from": "x.pt"}
+    assert all(torch.equal(v, saved["loss"][k]) for k, v in loss.state_dict().items())

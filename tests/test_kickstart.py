@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from atc_torchrl import make_env
-from atc_torchrl.config import AlgoConfig
+from atc_torchrl.config import AlgoConfig, to_train_config
 from atc_torchrl.errors import ConfigError
 from atc_torchrl.models import make_actor_critic
 from atc_torchrl.models.rules import RulesPolicy
@@ -79,7 +79,7 @@ def test_the_weight_anneals_to_zero_and_a_bad_teacher_is_one_error():
     assert [round(kick_coef(floor, e), 6) for e in (0, 50, 100, 400)] == [1.0, 0.6, 0.2, 0.2]  # kept at the floor
     with pytest.raises(ConfigError, match="algo.kickstart = 'teacher'.*choose none, rules.*or imitation"):
         AlgoConfig(kickstart="teacher")
-    with pytest.raises(ConfigError, match="kickstart=imitation.*set algo.imitation_episodes"):
-        AlgoConfig(kickstart="imitation")
+    with pytest.raises(ConfigError, match="kickstart=imitation.*set algo.imitation_episodes.*or init_from"):
+        to_train_config({"algo": {"kickstart": "imitation"}})
     with pytest.raises(ConfigError, match="kickstart_episodes"):
         AlgoConfig(kickstart="rules", kickstart_episodes=0)

@@ -141,7 +141,7 @@ def pretrain(loss, cfg, run_dir) -> dict:
     algo, actor = cfg.algo, loss.actor_network
     env_cfg = {**dataclasses.asdict(cfg.env), "compile": False}  # episodes of a few envs: compiling costs more
     gen = torch.Generator().manual_seed(derive_seed(cfg.seed, "imitation/minibatches"))
-    data, report = None, {}
+    data, report, path = None, {}, Path(run_dir) / "checkpoints" / "imitation.pt"  # saved after each round
     for r in range(algo.imitation_rounds):
         env = make_env(num_envs=algo.imitation_envs, seed=derive_seed(cfg.seed, f"imitation/{r}"), **env_cfg)
         t0 = time.perf_counter()
@@ -152,9 +152,23 @@ def pretrain(loss, cfg, run_dir) -> dict:
                  algo.imitation_rounds, "the network" if r else "the oracle", new.batch_size[0],
                  time.perf_counter() - t0, data.batch_size[0])
         report = fit(loss, data, algo.imitation_epochs, algo.minibatch_size, algo.lr, gen)
-    path = Path(run_dir) / "checkpoints" / "imitation.pt"
-    save_checkpoint(path, {"config": yaml.safe_dump(cfg.to_dict(), sort_keys=False), "loss": loss.state_dict(),
-                           "imitation": report, "counters": {}, "tracker": {}})
+        _save(path, loss, cfg, {**report, "round": r + 1})
     log.info("imitation: the network's weights in %s (an init_from= or evaluate checkpoint=); PPO starts from "
              "them", path)
     return report
+
+
+def start_network(loss, cfg, run_dir):
+    """A new run's start (the Trainer calls it unless resuming): imitation when algo.imitation_episodes > 0;
+    otherwise, under algo.kickstart=imitation, the init_from= weights saved as the run's teacher (the same
+    checkpoints/imitation.pt), so that PPO fine-tunes a network imitation trained in an earlier run."""
+    if cfg.algo.imitation_episodes:
+        pretrain(loss, cfg, run_dir)
+    elif cfg.algo.kickstart == "imitation":
+        _save(Path(run_dir) / "checkpoints" / "imitation.pt", loss, cfg, {"from": cfg.init_from})
+
+
+def _save(path: Path, loss, cfg, info: dict):
+    """A weights-only checkpoint (evaluate and init_from read it), with what made it under "imitation"."""
+    save_checkpoint(path, {"config": yaml.safe_dump(cfg.to_dict(), sort_keys=False), "loss": loss.state_dict(),
+                           "imitation": info, "counters": {}, "tracker": {}})

@@ -44,7 +44,7 @@ from atc_torchrl.training.collect import batches, make_collector, sync_weights
 from atc_torchrl.training.episodes import EpisodeTracker
 from atc_torchrl.training.final import FinalEvaluation, LearningCurve
 from atc_torchrl.training.hooks import Hook
-from atc_torchrl.training.imitation import pretrain
+from atc_torchrl.training.imitation import start_network
 from atc_torchrl.training.kickstart import add_teacher_actions, kick_coef
 from atc_torchrl.training.loggers import make_loggers
 from atc_torchrl.training.ppo import FiniteGuard, add_advantages, make_loss, ppo_update, valid_entries
@@ -115,8 +115,8 @@ class Trainer:
         if cfg.init_from:
             load_model_weights(self.loss, load_checkpoint(cfg.init_from)["loss"], cfg.init_from)
             log.info("initialised the network from %s", cfg.init_from)
-        if cfg.algo.imitation_episodes and not cfg.resume:  # the oracle's advisories first (training/imitation.py)
-            pretrain(self.loss, cfg, self.run_dir)
+        if not cfg.resume:  # imitation of the oracle, the kickstart's teacher (training/imitation.py)
+            start_network(self.loss, cfg, self.run_dir)
         if not cfg.resume:
             return None
         ck = load_checkpoint(cfg.resume)
