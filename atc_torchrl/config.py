@@ -107,6 +107,7 @@ class AlgoConfig:
     imitation_rounds: int = 1
     imitation_epochs: int = 10
     imitation_envs: int = 16
+    imitation_objective: str = "schedule"  # the oracle's plan (oracle/planner.py): schedule (few changes) or time
 
     def __post_init__(self):
         for name in ("lr", "clip_epsilon", "max_grad_norm"):
@@ -129,6 +130,9 @@ class AlgoConfig:
         _positive("algo", "kickstart_final", self.kickstart_final, zero=True)
         _positive("algo", "kickstart_episodes", self.kickstart_episodes, integer=True)
         _positive("algo", "imitation_episodes", self.imitation_episodes, integer=True, zero=True)
+        if self.imitation_objective not in ("schedule", "time"):
+            raise ConfigError(f"algo.imitation_objective = {self.imitation_objective!r}: choose schedule (the "
+                              "oracle's least time off the entry-speed schedule) or time (its least flight time)")
         for name in ("imitation_rounds", "imitation_epochs", "imitation_envs"):
             _positive("algo", name, getattr(self, name), integer=True)
         if self.bf16 not in (True, False, "auto"):

@@ -107,3 +107,20 @@ def test_deterministic_and_bound_to_the_env():
     with pytest.raises(ConfigError, match="bind_env"):
         OraclePolicy()(env.reset())
     assert SCRIPTED["oracle"].simulator == "vector"
+
+
+def test_the_schedule_objective_keeps_the_entry_speed_schedule():
+    """PlanConfig(objective="schedule") (imitation's teacher): the same safety, no delay either way and fewer
+    speed changes than the least-flight-time plan, which flies everyone fast (delay far below 0)."""
+    from atc_torchrl.evaluation.metrics import controller_metrics
+    from atc_torchrl.oracle.planner import PlanConfig
+
+    out = {}
+    for objective in ("time", "schedule"):
+        env = make_env(case="C", num_envs=2, aircraft=6, seed=1, compile=False)
+        raw = play(env, OraclePolicy(plan=PlanConfig(objective=objective)), 2, progress=False)
+        out[objective] = (raw["score"], controller_metrics(raw))
+    (score_t, time_), (score_s, sched) = out["time"], out["schedule"]
+    assert score_s == score_t == [6, 6]
+    assert abs(sched["delay_s_per_aircraft"]) < 5 and time_["delay_s_per_aircraft"] < -100
+    assert sched["speed_changes_per_aircraft"] < time_["speed_changes_per_aircraft"] / 2

@@ -33,7 +33,7 @@ class Result:
 
 def solve(c: np.ndarray, integrality: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: spmatrix | sparray,
           row_lb: np.ndarray, row_ub: np.ndarray, *, time_limit: float, node_limit: int, gap: float,
-          start: np.ndarray | None = None) -> Result:
+          start: np.ndarray | None = None, abs_gap: float = 0.0) -> Result:
     """min c x over lo <= x <= hi, row_lb <= a x <= row_ub, x integer where integrality is 1; one thread
     (the benchmark runs one process per core), deterministic but for the time limit (CPU s of this process)."""
     h = highspy.Highs()
@@ -42,6 +42,8 @@ def solve(c: np.ndarray, integrality: np.ndarray, lo: np.ndarray, hi: np.ndarray
     h.setOptionValue("time_limit", float(time_limit) * _load[0] + 0.05)
     h.setOptionValue("mip_max_nodes", int(node_limit))
     h.setOptionValue("mip_rel_gap", float(gap))
+    if abs_gap > 0:  # an objective near 0 (the schedule's) cannot close a relative gap
+        h.setOptionValue("mip_abs_gap", float(abs_gap))
     inf = highspy.kHighsInf
     lp = highspy.HighsLp()
     lp.num_col_, lp.num_row_ = len(c), a.shape[0]

@@ -28,6 +28,7 @@ from scipy.sparse import coo_matrix
 
 from atc_torchrl.oracle import solve
 
+SCHEDULE_GAP_S = 2.0  # the schedule objective's gap: s off schedule per aircraft (a relative gap cannot close near 0)
 LOST_WEIGHT = 1.0e5  # s of total flight time one aircraft given up is worth: more than any plan's total delay
 TRAIL_ROUNDS = 3  # plans of one call at most, adding the in-trail rows a plan with give-ups overtook
 
@@ -55,6 +56,8 @@ class PlanConfig:
     window_ahead: int = 5  # and the later ones planned with them, decided again by the next window
     window_time_s: float = 0.8  # per window
     polish_time_s: float = 1.0  # the orders free (the give-ups fixed) from a plan; a repair's solve
+    # beside the give-ups: "time", least flight time; "schedule", least |t - t_entry_speed| at the knots (few changes)
+    objective: str = "time"
 
 
 @dataclass
@@ -315,6 +318,15 @@ def _plan(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, en
                     continue
                 # ea_const + ea_coef * ya <= el_const + el_coef * yl
                 rows.add([ea[1], el[1]], [ea[2], -el[2]], ub=el[0] - ea[0])
+        dev = []  # the schedule objective: one column per knot past the entry, >= |t - t_schedule|
+        if cfg.objective == "schedule":
+            for i in range(m):
+                sched = entry_s[i] + knots[routes[i]] * 3600 / kin.v0
+                for k in range(1, off[i + 1] - off[i]):
+                    rows.add([off[i] + k, nvar], [1.0, -1.0], ub=sched[k])
+                    rows.add([off[i] + k, nvar], [1.0, 1.0], lb=sched[k])
+                    dev.append((i, nvar))
+                    nvar += 1
         # Speed between knots, and the pace change between consecutive stretches.
         kappa = cfg.accel_factor * 3600.0 ** 2 * kin.a / kin.v0 ** 3  # (s/nm) per nm
         lo, hi = np.full(nvar, -np.inf), np.full(nvar, np.inf)
@@ -336,17 +348,19 @@ def _plan(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, en
         for v in z_col.values():
             lo[v], hi[v] = 0.0, 1.0
         c = np.zeros(nvar)
-        for i in range(m):  # the time of leaving (the exit, between knots), less the fixed entry
+        for i, v in dev:  # each aircraft's deviations weighted alike, whatever its knots
+            lo[v], c[v] = 0.0, 1.0 / (off[i + 1] - off[i] - 1)
+        for i in range(m if not dev else 0):  # the time of leaving (the exit, between knots), less the fixed entry
             cols, w = at(i, geom.end[routes[i]])
             c[cols] += w
         for v in lost_col.values():
             c[v] = LOST_WEIGHT
         a, row_lb, row_ub = rows.matrix(nvar)
         keyed = {v: k[:2] for k, v in ybin.items()} | {v: k for k, v in z_col.items()}
-        keyed.update({v: (i,) for i, v in lost_col.items()})
+        keyed.update({v: (i,) for i, v in lost_col.items()} | {v: (i,) for i, v in dev})
         col_owner, row_owner = solve.owners(nvar, [np.arange(off[i], off[i + 1]) for i in range(m)], keyed,
                                             np.asarray(rows.r, dtype=int), np.asarray(rows.c, dtype=int), a.shape[0])
-        return dict(c=c, integrality=integrality, lo=lo, hi=hi, a=a, row_lb=row_lb, row_ub=row_ub,
+        return dict(c=c, abs_gap=SCHEDULE_GAP_S * m if dev else 0.0, integrality=integrality, lo=lo, hi=hi, a=a, row_lb=row_lb, row_ub=row_ub,
                     fifo_y=fifo_y, nbin=len(ybin) + len(lost_col), lost_col=lost_col, ykeys=ybin,
                     col_owner=col_owner, row_owner=row_owner)
 

@@ -78,6 +78,8 @@ def run(model: dict, c=None, lo=None, hi=None, rows=None, start=None, **opts) ->
     a, rl, ru = model["a"], model["row_lb"], model["row_ub"]
     if rows is not None:
         a, rl, ru = a.tocsr()[rows].tocsc(), rl[rows], ru[rows]
+    if c is None:  # the model's own objective: its absolute gap too (a count's search closes its own)
+        opts.setdefault("abs_gap", model.get("abs_gap", 0.0))
     return highs.solve(c=model["c"] if c is None else c, integrality=model["integrality"],
                        lo=model["lo"] if lo is None else lo, hi=model["hi"] if hi is None else hi,
                        a=a, row_lb=rl, row_ub=ru, start=start, **opts)

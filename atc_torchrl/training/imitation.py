@@ -136,6 +136,7 @@ def pretrain(loss, cfg, run_dir) -> dict:
     resume): fits `loss`'s actor and critic in place, saves their weights in <run_dir>/checkpoints/imitation.pt
     and returns the last fit's report."""
     from atc_torchrl import make_env
+    from atc_torchrl.oracle.planner import PlanConfig
     from atc_torchrl.oracle.policy import OraclePolicy
 
     algo, actor = cfg.algo, loss.actor_network
@@ -146,7 +147,8 @@ def pretrain(loss, cfg, run_dir) -> dict:
         env = make_env(num_envs=algo.imitation_envs, seed=derive_seed(cfg.seed, f"imitation/{r}"), **env_cfg)
         t0 = time.perf_counter()
         with set_exploration_type(ExplorationType.RANDOM):
-            new = gather(env, OraclePolicy(), algo.imitation_episodes, algo.gamma, student=actor if r else None)
+            oracle = OraclePolicy(plan=PlanConfig(objective=algo.imitation_objective))
+            new = gather(env, oracle, algo.imitation_episodes, algo.gamma, student=actor if r else None)
         data = new if data is None else _cat(data, new)  # DAgger: every label so far
         log.info("imitation: round %d / %d (%s flies): %d labels in %.0f s, %d in all", r + 1,
                  algo.imitation_rounds, "the network" if r else "the oracle", new.batch_size[0],
