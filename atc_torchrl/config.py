@@ -107,7 +107,7 @@ class AlgoConfig:
     imitation_rounds: int = 1
     imitation_epochs: int = 10
     imitation_envs: int = 16
-    imitation_objective: str = "schedule"  # the oracle's plan (oracle/planner.py): schedule (few changes) or time
+    imitation_objective: str = "time"  # the oracle's plan (oracle/planner.py): time, or schedule (measured worse)
 
     def __post_init__(self):
         for name in ("lr", "clip_epsilon", "max_grad_norm"):
