@@ -58,6 +58,12 @@ algo:
   kickstart: rules
   kickstart_coef: 1.0
   kickstart_episodes: 2000
+  kickstart_final: 0.2
+  imitation_episodes: 0
+  imitation_rounds: 1
+  imitation_epochs: 10
+  imitation_envs: 16
+  imitation_objective: schedule
 collector:
   workers: 0
   parallel_episodes: 30
@@ -73,7 +79,7 @@ logger:
   csv: true
   tensorboard: false
   wandb:
-    enabled: true
+    enabled: false
     mode: offline
     project: atc-torchrl
     timeout_s: 30.0
@@ -92,5 +98,5 @@ checkpoint:
 seed: 0
 threads: 1
 device: cpu
-resume: null
+resume: experiments/runs/generalist_kick_s0/checkpoints/last.pt
 init_from: null
