@@ -1,6 +1,7 @@
 """Imitation of the oracle (training/imitation.py): returns are cut at each slot's episode end, the labels are
 the oracle's advisories (its tracker's where the student flies off its plan), fitting pulls the network to them
-and the critic to the returns, and pretrain() leaves weights that evaluate as a checkpoint and teach as the kickstart's "imitation"."""
+and the critic to the returns, and pretrain() leaves weights that evaluate as a checkpoint and teach as the
+kickstart's "imitation"."""
 
 from __future__ import annotations
 

@@ -360,9 +360,9 @@ def _plan(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, en
         keyed.update({v: (i,) for i, v in lost_col.items()} | {v: (i,) for i, v in dev})
         col_owner, row_owner = solve.owners(nvar, [np.arange(off[i], off[i + 1]) for i in range(m)], keyed,
                                             np.asarray(rows.r, dtype=int), np.asarray(rows.c, dtype=int), a.shape[0])
-        return dict(c=c, abs_gap=SCHEDULE_GAP_S * m if dev else 0.0, integrality=integrality, lo=lo, hi=hi, a=a, row_lb=row_lb, row_ub=row_ub,
+        return dict(c=c, integrality=integrality, lo=lo, hi=hi, a=a, row_lb=row_lb, row_ub=row_ub,
                     fifo_y=fifo_y, nbin=len(ybin) + len(lost_col), lost_col=lost_col, ykeys=ybin,
-                    col_owner=col_owner, row_owner=row_owner)
+                    col_owner=col_owner, row_owner=row_owner, abs_gap=SCHEDULE_GAP_S * m if dev else 0.0)
 
     # A repair keeps the previous plan's decisions where they fit, but those of the aircraft whose margins
     # changed; else the MILP from the first-come-first-served plan, then the one with give-ups (solve.py).

@@ -1,21 +1,22 @@
-"""Imitation of the oracle (issue 28): the network starts from the centralised planner's advisories, learned
-by behaviour cloning and DAgger (Ross et al., 2011), before PPO trains it on its own reward.
+"""Imitation of the oracle (issue 28): the network starts from the centralised planner's advisories, learned by
+behaviour cloning and DAgger (Ross et al., 2011), before PPO trains it on its own reward.
 
     python train.py +case=generalist algo.imitation_episodes=400 algo.imitation_rounds=2
 
-Round 1 plays `imitation_episodes` episodes of the training env flown by the oracle (oracle/policy.py: it
-plans each episode from its arrivals and flies the plan) and records, for every active aircraft and step, the
-observation the policy would see and the oracle's advisory. Each further round lets the network (sampling)
-fly the same number of fresh episodes while the oracle labels them: where an aircraft is off the oracle's
-flight, the label is the oracle's tracker back to its plan, so the network learns what to do in the states it
-reaches itself. After each round the actor is fitted to all the labels so far (cross-entropy) and the critic
-to the discounted returns of the episodes (their reward is the env's own), so that PPO starts with a value
-that matches its policy. The weights are saved in <run>/checkpoints/imitation.pt and PPO goes on from them (given an init_from,
-imitation starts from those weights); a resumed run skips all of it.
+Round 1 plays `imitation_episodes` episodes of the training env flown by the oracle (oracle/policy.py: it plans
+each episode from its arrivals and flies the plan) and records, for every active aircraft and step, the
+observation the policy would see and the oracle's advisory. Each further round lets the network (sampling) fly
+the same number of fresh episodes while the oracle labels them: where an aircraft is off the oracle's flight,
+the label is the oracle's tracker back to its plan, so the network learns what to do in the states it reaches
+itself. After each round the actor is fitted to all the labels so far (cross-entropy) and the critic to the
+discounted returns of the episodes (their reward is the env's own), so that PPO starts with a value that matches
+its policy. The weights are saved in <run>/checkpoints/imitation.pt and PPO goes on from them (given an
+init_from, imitation starts from those weights); a resumed run skips all of it.
 
 Why our own loop and not the collector: the oracle plans from the environment's state (every arrival of the
-episode), which a collector's worker processes do not hand out; one batched env in this process is enough
-(the oracle's planning, not the simulator, is the cost: ~1-3 CPU s an episode).
+episode), which a collector's worker processes do not hand out; one batched env in this process is enough (the
+oracle's planning, not the simulator, is the cost: ~1-3 CPU s an episode). What it measured: docs/advisories.md
+("Imitation of the oracle": the student reaches the rule's level on held-out sectors, not the oracle's).
 """
 
 from __future__ import annotations
