@@ -94,3 +94,10 @@ def test_sector_curves_draws_a_case_d_run(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["sector_curves.py", str(tmp_path), "--out", str(png)])
     with pytest.raises(SystemExit, match=r"no csv/\*/scalars/episodes.csv"):
         curves.main()
+
+
+def test_screen_policy_prints_each_mode_of_a_cell(tmp_path, capsys):
+    found = _script("screen_policy").screen("hold", 2, tmp_path, aircraft=4, cells={"A, B, C 1x": ("D", 1)})
+    line = capsys.readouterr().out.strip()
+    assert list(found) == ["A, B, C 1x"] and " scripted " in line and " man.  0.00" in line  # hold: no manoeuvre
+    assert (tmp_path / "hold" / "ABC_1x" / "result.json").is_file()
