@@ -63,7 +63,7 @@ algo:
   imitation_rounds: 1
   imitation_epochs: 10
   imitation_envs: 16
-  imitation_objective: schedule
+  imitation_objective: time
 collector:
   workers: 0
   parallel_episodes: 30
