@@ -350,7 +350,7 @@ def _plan(geom, kin: Kin, cfg: PlanConfig, los_nm: float, routes: np.ndarray, en
         c = np.zeros(nvar)
         for i, v in dev:  # each aircraft's deviations weighted alike, whatever its knots
             lo[v], c[v] = 0.0, 1.0 / (off[i + 1] - off[i] - 1)
-        for i in range(m if not dev else 0):  # the time of leaving (the exit, between knots), less the fixed entry
+        for i in range(m) if cfg.objective == "time" else ():  # each exit's time (between knots) less its entry
             cols, w = at(i, geom.end[routes[i]])
             c[cols] += w
         for v in lost_col.values():

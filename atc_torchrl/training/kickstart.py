@@ -49,10 +49,13 @@ def kick_coef(algo, episodes: int) -> float:
 
 
 @functools.lru_cache(maxsize=2)
-def _imitation_net(path: str):
+def _imitation_net(path: str, mtime_ns: int):
+    """The teacher network of imitation.pt (mtime_ns: a rewritten file is read again), run as the policy is on
+    flat entries (ActiveSlotsNet: rows grouped by intruder count, padding trimmed)."""
     from atc_torchrl.checkpoint import load_checkpoint, network_from_checkpoint
+    from atc_torchrl.models.policy import ActiveSlotsNet
 
-    return network_from_checkpoint(load_checkpoint(path), path)[0]
+    return ActiveSlotsNet(network_from_checkpoint(load_checkpoint(path), path)[0])
 
 
 @torch.no_grad()
@@ -60,16 +63,16 @@ def add_teacher_actions(flat: TensorDict, teacher: str, run_dir=None) -> TensorD
     """The teacher's action for every flat valid entry [N] (all of them active aircraft); run_dir: the run's
     folder, whose checkpoints/imitation.pt is the "imitation" teacher."""
     own, intr, imask = flat.get("observation"), flat.get("intruders"), flat.get("intruder_mask").bool()
+    mask = torch.ones(own.shape[:-1], dtype=torch.bool, device=own.device)
     if teacher == "rules":
-        mask = torch.ones(own.shape[:-1], dtype=torch.bool, device=own.device)
         flat.set(TEACHER_KEY, RulesPolicy().act(own, intr, imask, mask))
     elif teacher == "imitation":
         path = Path(run_dir) / "checkpoints" / "imitation.pt"
         if not path.is_file():
             raise ConfigError(f"algo.kickstart=imitation: {path} is missing; it is written when a run starts with "
                               "algo.imitation_episodes > 0 (keep it beside a run's last.pt to resume)")
-        net = _imitation_net(str(path)).to(own.device)
-        flat.set(TEACHER_KEY, net(own, intr, imask)[0].argmax(-1))
+        net = _imitation_net(str(path), path.stat().st_mtime_ns).to(own.device)
+        flat.set(TEACHER_KEY, net(own, intr, imask, mask)[0].argmax(-1))
     else:
         raise ValueError(f"unknown kickstart teacher {teacher!r}")
     return flat

@@ -117,7 +117,6 @@ class Trainer:
             log.info("initialised the network from %s", cfg.init_from)
         if not cfg.resume:  # imitation of the oracle, the kickstart's teacher (training/imitation.py)
             start_network(self.loss, cfg, self.run_dir)
-        if not cfg.resume:
             return None
         ck = load_checkpoint(cfg.resume)
         lacking = [k for k in ("optim", "rng", "tracker", "counters") if k not in ck]
@@ -249,9 +248,10 @@ class Trainer:
 
     def checkpoint(self, final: bool = False):
         """The hooks' files (best.pt), then last.pt every checkpoint.every iterations and at the end."""
+        every = self.cfg.checkpoint.every
         for h in self.hooks:
             h.on_checkpoint(self)
-        if final or (self.cfg.checkpoint.every > 0 and self.counters["iteration"] % self.cfg.checkpoint.every == 0):
+        if final or (every > 0 and self.counters["iteration"] % every == 0):
             save_checkpoint(self.ckpt_dir / "last.pt", self.payload())
             self.saved["last.pt"] = self.counters["iteration"]
 
